@@ -1,0 +1,5 @@
+import sys
+
+from colmask.cli import main
+
+sys.exit(main())

@@ -1,0 +1,28 @@
+"""Arguments that several commands share, spelled once."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def add_output(parser: argparse.ArgumentParser, *, help: str, required: bool = True) -> None:
+    parser.add_argument("-o", "--out", type=Path, required=required, help=help)
+    add_overwrite(parser)
+
+
+def add_overwrite(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--overwrite", action="store_true", help="replace existing output instead of refusing"
+    )
+
+
+def add_preset(parser: argparse.ArgumentParser, presets, default: str = "paper") -> None:
+    parser.add_argument(
+        "--preset", choices=sorted(presets), default=default,
+        help=f"named parameter set (default: {default}; 'paper' = the paper's Table A1)",
+    )
+
+
+def add_json(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--json", type=Path, help="also write the metrics to this JSON file")

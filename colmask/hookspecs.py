@@ -1,0 +1,35 @@
+"""Hook specifications. Every hook takes a ``register`` callback, as llm's do.
+
+``register(cls)`` takes a component class (a subclass of the matching base in
+``colmask.interfaces``) whose ``name`` class attribute is the name users type.
+The host (``colmask.plugins``) validates the class and reports name clashes.
+"""
+
+from collections.abc import Callable
+
+from pluggy import HookimplMarker, HookspecMarker
+
+hookspec = HookspecMarker("colmask")
+hookimpl = HookimplMarker("colmask")
+
+Register = Callable[[type], None]
+
+
+@hookspec
+def register_segmenters(register: Register) -> None:
+    """Register :class:`colmask.interfaces.Segmenter` subclasses (image sequence -> occluder masks)."""
+
+
+@hookspec
+def register_matchers(register: Register) -> None:
+    """Register :class:`colmask.interfaces.Matcher` subclasses (image pair -> scored matches)."""
+
+
+@hookspec
+def register_mvs_backends(register: Register) -> None:
+    """Register :class:`colmask.interfaces.MVSBackend` subclasses (workspace -> depth/normal maps)."""
+
+
+@hookspec
+def register_depth_filters(register: Register) -> None:
+    """Register :class:`colmask.interfaces.DepthFilter` subclasses (depth maps + masks -> masked copies)."""
