@@ -17,19 +17,19 @@ Register = Callable[[type], None]
 
 @hookspec
 def register_segmenters(register: Register) -> None:
-    """Register :class:`colmask.interfaces.Segmenter` subclasses (image sequence -> occluder masks)."""
+    """Register :class:`~colmask.interfaces.Segmenter` classes: image sequence -> occluder masks."""
 
 
 @hookspec
 def register_matchers(register: Register) -> None:
-    """Register :class:`colmask.interfaces.Matcher` subclasses (image pair -> scored matches)."""
+    """Register :class:`~colmask.interfaces.Matcher` classes: image pair -> scored matches."""
 
 
 @hookspec
 def register_mvs_backends(register: Register) -> None:
-    """Register :class:`colmask.interfaces.MVSBackend` subclasses (workspace -> depth/normal maps)."""
+    """Register :class:`~colmask.interfaces.MVSBackend` classes: workspace -> depth, normal maps."""
 
 
 @hookspec
 def register_depth_filters(register: Register) -> None:
-    """Register :class:`colmask.interfaces.DepthFilter` subclasses (depth maps + masks -> masked copies)."""
+    """Register :class:`~colmask.interfaces.DepthFilter` classes: depth maps -> masked copies."""

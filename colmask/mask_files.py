@@ -79,7 +79,9 @@ def read_mask(path: str | Path, size: tuple[int, int] | None = None) -> np.ndarr
     return mask > 0
 
 
-def find_masks(masks_dir: str | Path, image_names: Iterable[str], fmt: str = "colmap") -> list[Path]:
+def find_masks(
+    masks_dir: str | Path, image_names: Iterable[str], fmt: str = "colmap"
+) -> list[Path]:
     """The mask path of every image; raises listing every image whose mask is missing.
 
     COLMAP 3.8 would silently process such images unmasked.
@@ -94,7 +96,9 @@ def find_masks(masks_dir: str | Path, image_names: Iterable[str], fmt: str = "co
         if not path.is_file():
             missing.append(name)
     if missing:
-        shown = ", ".join(missing[:5]) + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
+        shown = ", ".join(missing[:5]) + (
+            f" and {len(missing) - 5} more" if len(missing) > 5 else ""
+        )
         raise ColmaskError(
             f"{len(missing)} image(s) have no mask in {masks_dir} "
             f"(expected e.g. {mask_name(missing[0], fmt)}): {shown}"
@@ -103,7 +107,9 @@ def find_masks(masks_dir: str | Path, image_names: Iterable[str], fmt: str = "co
 
 
 def read_masks(
-    masks_dir: str | Path, image_names: Iterable[str], sizes: Iterable[tuple[int, int]] | None = None
+    masks_dir: str | Path,
+    image_names: Iterable[str],
+    sizes: Iterable[tuple[int, int]] | None = None,
 ) -> list[np.ndarray]:
     """Validity maps of every image (COLMAP naming), checked for presence and size."""
     image_names = list(image_names)

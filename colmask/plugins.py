@@ -27,6 +27,7 @@ DEFAULT_PLUGINS = (
     "colmask.matchers",
     "colmask.dense.builtin",
     "colmask.depth_filters",
+    "colmask.external",
 )
 
 #: names that installable plugins provide, with the extra that installs them
@@ -109,7 +110,8 @@ def get_plugin_manager() -> pluggy.PluginManager:
             try:
                 module = importlib.import_module(module_name)
             except ModuleNotFoundError as exc:
-                if exc.name != module_name:  # the module exists but an import inside it failed
+                # only a built-in that is absent is skipped; a failing import inside one raises
+                if exc.name is None or not module_name.startswith(exc.name):
                     raise
                 continue
             pm.register(module, name=module_name)

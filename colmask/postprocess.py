@@ -69,9 +69,7 @@ def boundary_connected(mask: np.ndarray) -> np.ndarray:
     n, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
     if n <= 1:
         return mask.copy()
-    edge_labels = np.unique(
-        np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]])
-    )
+    edge_labels = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
     keep = np.zeros(n, bool)
     keep[edge_labels] = True
     keep[0] = False
@@ -158,7 +156,9 @@ class Screening:
 
 
 def screen(
-    occluder: np.ndarray, border: np.ndarray | None = None, options: PostprocessOptions | None = None
+    occluder: np.ndarray,
+    border: np.ndarray | None = None,
+    options: PostprocessOptions | None = None,
 ) -> Screening:
     """Degenerate-mask screening (Table A1: reject all-black and edge-dominated responses).
 

@@ -1,0 +1,98 @@
+"""``colmask masks IMAGES -o MASKS``."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from colmask.cli.common import add_output
+from colmask.errors import ColmaskError
+from colmask.mask_files import FORMATS
+
+
+def parse_options(pairs: list[str]) -> dict[str, object]:
+    """``["k=v", ...]`` -> dict; values that look like numbers or booleans are converted."""
+    options: dict[str, object] = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key:
+            raise ColmaskError(f"--option takes KEY=VALUE, got {pair!r}")
+        options[key.replace("-", "_")] = _convert(value)
+    return options
+
+
+def _convert(value: str) -> object:
+    lowered = value.lower()
+    if lowered in ("true", "false"):
+        return lowered == "true"
+    for kind in (int, float):
+        try:
+            return kind(value)
+        except ValueError:
+            pass
+    return value
+
+
+def add_segmenter_args(parser: argparse.ArgumentParser) -> None:
+    """The segmenter choice and its options, shared by ``masks``, ``run`` and ``compare``."""
+    parser.add_argument(
+        "--segmenter", default="geometry",
+        help="segmenter name (default: geometry; `colmask plugins` lists the installed ones)",
+    )
+    parser.add_argument(
+        "--masks-from", type=Path,
+        help="for --segmenter folder: masks in COLMAP naming, 0 = invalid",
+    )
+    parser.add_argument("--device", help="cpu or cuda, for segmenters that run a model")
+    parser.add_argument(
+        "--checkpoint", type=Path, help="local model checkpoint, for learned segmenters"
+    )
+    parser.add_argument(
+        "--option", action="append", default=[], metavar="KEY=VALUE",
+        help="any other segmenter option, repeatable",
+    )
+
+
+def segmenter_options(args: argparse.Namespace) -> dict[str, object]:
+    return {
+        "masks_from": args.masks_from,
+        "device": args.device,
+        "checkpoint": args.checkpoint,
+        **parse_options(args.option),
+    }
+
+
+def add_parser(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "masks", help="occluder masks for an image folder, in COLMAP naming and polarity",
+        description="Write a validity mask (0 = occluder/border, 255 = valid) for every image, "
+        "plus camera_mask.png, prompts.json and masks_report.json.",
+    )
+    parser.add_argument("images", type=Path, help="image folder (name order = temporal order)")
+    add_output(parser, help="output mask folder")
+    add_segmenter_args(parser)
+    parser.add_argument("--preset", default="paper", help="parameter preset (default: paper)")
+    parser.add_argument(
+        "--format", choices=FORMATS, default="colmap",
+        help="colmap: <image name>.png (default); openmvs: <basename>.mask.png, label 0 = ignore",
+    )
+    parser.add_argument(
+        "--allow-mixed-sizes", action="store_true", help="accept images of different sizes"
+    )
+    parser.add_argument(
+        "--border-threshold", type=int, default=10,
+        help="border pixels have max(R,G,B) <= this in every frame (default: 10, Table A1)",
+    )
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from colmask.masks import generate
+
+    out = generate(
+        args.images, args.out, segmenter=args.segmenter, segmenter_options=segmenter_options(args),
+        preset=args.preset, fmt=args.format, overwrite=args.overwrite,
+        allow_mixed_sizes=args.allow_mixed_sizes, border_threshold=args.border_threshold,
+    )
+    print(out)
+    return 0

@@ -1,0 +1,1 @@
+"""Segmenters: image sequence -> per-image occluder masks (see ``colmask.interfaces.Segmenter``)."""

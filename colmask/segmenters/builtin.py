@@ -1,0 +1,10 @@
+"""Registers the built-in segmenters through the same hook as third-party ones."""
+
+from colmask.hookspecs import hookimpl
+from colmask.segmenters.basic import FolderSegmenter, NoneSegmenter
+
+
+@hookimpl
+def register_segmenters(register):
+    register(NoneSegmenter)
+    register(FolderSegmenter)
