@@ -1,0 +1,1 @@
+"""Evaluation against ground truth: one module per ``colmask eval KIND`` (masks, sparse, dense)."""
