@@ -27,8 +27,11 @@ class SkippedFileWarning(UserWarning):
 
 
 def natural_key(name: str) -> list:
-    """Sort key that orders ``frame2`` before ``frame10``."""
-    return [int(part) if part.isdigit() else part.lower() for part in re.split(r"(\d+)", name)]
+    """Sort key that orders ``frame2`` before ``frame10``, folder by folder."""
+    return [
+        [int(part) if part.isdigit() else part.lower() for part in re.split(r"(\d+)", component)]
+        for component in name.split("/")
+    ]
 
 
 @dataclass(frozen=True)

@@ -35,7 +35,7 @@ class PostprocessOptions:
     max_foreground_ratio: float = 0.6  # a mask covering more of the image is "too_large"
     edge_band: float = 0.02  # boundary band width, fraction of min(H, W) (at least 2 px)
     max_edge_share: float = 0.5  # reject if more of the mask than this lies in the band ...
-    max_perimeter_coverage: float = 0.3  # ... or it covers this much of the image perimeter
+    max_perimeter_coverage: float = 0.2  # ... or it covers this much of the image perimeter
 
 
 #: named clean-up settings; the segmenters pick theirs (Table A2)
