@@ -1,0 +1,41 @@
+# The two commands a newcomer runs (README): `make demo` and `make test`.
+# Each installs what it needs into .venv first; system packages come from apt.
+PYTHON ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+# torch 2.13.0 (CPU) is the release the project's machines hold on disk; any torch >= 2.1 works
+TORCH ?= torch==2.13.0
+PYTEST_ARGS ?=
+
+.PHONY: demo test test-slow test-plugins system-deps install lint
+
+system-deps:
+	@missing=""; \
+	command -v colmap >/dev/null || missing="$$missing colmap"; \
+	ldconfig -p | grep -q libusb-1.0 || missing="$$missing libusb-1.0-0"; \
+	ldconfig -p | grep -q libgomp || missing="$$missing libgomp1"; \
+	if [ -n "$$missing" ]; then \
+	  echo "installing system packages:$$missing"; \
+	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
+	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq $$missing >/dev/null; \
+	fi
+
+$(BIN)/colmask: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install -q --disable-pip-version-check $(TORCH)
+	$(BIN)/pip install -q --disable-pip-version-check -e ".[dev]"
+	@touch $@
+
+install: system-deps $(BIN)/colmask
+
+demo: install
+	$(BIN)/colmask demo -o demo-out
+
+test: install
+	COLMASK_PROGRESS=0 $(BIN)/pytest -m "not slow" tests integration $(PYTEST_ARGS)
+
+test-slow: install
+	COLMASK_PROGRESS=0 $(BIN)/pytest -m slow tests integration $(PYTEST_ARGS)
+
+lint: install
+	$(BIN)/ruff check .
