@@ -22,7 +22,7 @@ Definitions where the paper is terse are in ``docs/masks.md``.
 from __future__ import annotations
 
 from collections.abc import Iterator
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import cv2
@@ -34,8 +34,14 @@ from colmask.interfaces import Matcher, MatchResult
 
 @dataclass(frozen=True, kw_only=True)
 class PromptOptions:
-    """Prompt generation; px at full image resolution."""
+    """Prompt generation. Lengths in px for an image ``reference_width`` px wide.
 
+    Table A1's pixel values are for 1882 px frames; every length here scales with
+    the image width (``scaled``), so that 8 px stays ~0.4 % of the width on any
+    camera. ``reference_width = 0`` takes them as absolute px.
+    """
+
+    reference_width: int = 1882  # px, image width the px values below are for (Table A1)
     window: int = 2  # frames per temporal window: pairs (i, i+1..i+window-1) (Table A1)
     stride: int = 1  # frames between window anchors (Table A1)
     min_score: float = 0.30  # matches with confidence alpha below this are dropped (Table A1)
@@ -56,6 +62,18 @@ class PromptOptions:
     stationary_cue: bool = False  # second cue: stationary matches under large motion (ours)
     stationary_fraction: float = 0.25  # "stationary": moves < this share of predicted motion
     min_dominant_motion: float = 8.0  # px of predicted motion below which the cue is silent
+
+
+def scaled(options: PromptOptions, width: int) -> PromptOptions:
+    """``options`` with its px lengths converted for an image ``width`` px wide."""
+    if options.reference_width <= 0 or width == options.reference_width:
+        return options
+    f = width / options.reference_width
+    return replace(
+        options, reference_width=width, ransac_threshold=options.ransac_threshold * f,
+        eta=options.eta * f, min_dominant_motion=options.min_dominant_motion * f,
+        cell_size=max(4, round(options.cell_size * f)),
+    )
 
 
 PRESETS: dict[str, PromptOptions] = {
@@ -272,6 +290,7 @@ def sequence_prompts(
     and kept only while a pending pair needs them.
     """
     n = len(sequence)
+    options = scaled(options, sequence.sizes[0][0])
     pairs = temporal_pairs(n, options)
     images: dict[int, np.ndarray] = {}
     done: dict[tuple[int, int], PairAnalysis] = {}
