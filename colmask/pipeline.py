@@ -1,0 +1,157 @@
+"""End to end: masks -> sparse -> dense -> fusion -> report (``colmask run``, ``colmask demo``).
+
+``WORK`` layout::
+
+    WORK/masks/          validity masks (colmask masks)
+    WORK/sfm/            database.db, sparse/0, dense/ (colmask sfm)
+    WORK/dense_masks/    masks undistorted for the dense stage, when SfM ran without them
+    WORK/cloud.ply       fused cloud (colmask fuse), fuse_report.json beside it
+    WORK/run_report.json per-stage times and resources (the paper's Table 7 columns)
+    WORK/report.md       tables and figures (WORK/figures/)
+
+Each stage is skipped when its report says it finished, so an interrupted
+run resumes where it stopped. ``sparse_masks`` / ``dense_masks`` switch the
+masks off per stage: the paper's Table 5 ablation.
+"""
+
+from __future__ import annotations
+
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from colmask import masks as mask_stage
+from colmask.files import finish_output, is_incomplete, prepare_output, write_json
+from colmask.report import StageTimer, gpu_peak_mib, peak_rss_mib
+
+MASKS, SFM, DENSE_MASKS, CLOUD = "masks", "sfm", "dense_masks", "cloud.ply"
+RUN_REPORT = "run_report.json"
+#: the stages' own reports (CONTRACTS)
+SFM_REPORT, MVS_REPORT, FUSE_REPORT = "sfm_report.json", "mvs_report.json", "fuse_report.json"
+
+
+@dataclass(frozen=True, kw_only=True)
+class RunOptions:
+    """What ``colmask run`` does; every method in ``colmask compare`` shares one of these."""
+
+    segmenter: str = "geometry"  # mask generator (`colmask plugins`)
+    segmenter_options: dict[str, Any] | None = None  # e.g. {"masks_from": ...} for `folder`
+    mask_preset: str = "paper"  # prompt / segmentation preset
+    sfm_preset: str = "paper"  # COLMAP settings, Table A1
+    mvs_preset: str = "paper"  # PatchMatch settings, Table A1 (`fast` for quick runs)
+    backend: str = "patchmatch"  # MVS backend
+    device: str = "cpu"  # cpu or cuda, for the MVS backend
+    sparse_masks: bool = True  # feature + correspondence filtering in SfM (section 3.3)
+    dense_masks: bool = True  # masked cost, anchors and fusion in MVS (section 3.4)
+    camera_model: str | None = None  # e.g. PINHOLE; None = the preset's
+    camera_params: str | None = None  # "fx,fy,cx,cy"; None = estimated
+
+
+def finished(folder: Path, report: str) -> bool:
+    """A stage's output is complete: its report exists and no incomplete marker remains."""
+    return (folder / report).is_file() and not is_incomplete(folder)
+
+
+def _read_json(path: Path) -> dict:
+    import json
+
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
+def _folder_gib(path: Path) -> float:
+    if path.is_file():
+        return path.stat().st_size / 2**30
+    return sum(p.stat().st_size for p in path.rglob("*") if p.is_file()) / 2**30
+
+
+def run(
+    images: str | Path,
+    work: str | Path,
+    options: RunOptions | None = None,
+    *,
+    overwrite: bool = False,
+) -> Path:
+    """Masks, mask-constrained SfM, masked MVS and mask-consistent fusion; returns ``work``."""
+    from colmask import dense, sparse
+    from colmask.dense.fusion import fuse
+    from colmask.undistort import undistort_masks
+
+    options = options or RunOptions()
+    images = Path(images)
+    work = prepare_output(work, overwrite=overwrite, inputs=[images])
+    timer = StageTimer()
+    masks_dir, sfm_dir = work / MASKS, work / SFM
+
+    with timer("frontend"):
+        if not finished(masks_dir, mask_stage.REPORT):
+            mask_stage.generate(
+                images, masks_dir, segmenter=options.segmenter,
+                segmenter_options=options.segmenter_options, preset=options.mask_preset,
+            )
+    with timer("sfm"):
+        if not finished(sfm_dir, SFM_REPORT):
+            sparse.reconstruct(
+                images, sfm_dir, masks_dir if options.sparse_masks else None,
+                preset=options.sfm_preset, camera_model=options.camera_model,
+                camera_params=options.camera_params,
+            )
+    workspace = sfm_dir / "dense"
+    dense_masks = None
+    if options.dense_masks:
+        dense_masks = workspace / "masks"
+        if not options.sparse_masks:  # SfM ran unmasked, so it undistorted no masks
+            dense_masks = work / DENSE_MASKS
+            if not dense_masks.is_dir() or is_incomplete(dense_masks):
+                shutil.rmtree(dense_masks, ignore_errors=True)
+                undistort_masks(workspace, masks_dir, sfm_dir / "sparse" / "0", out=dense_masks)
+    with timer("depth"):
+        if not finished(workspace, MVS_REPORT):
+            dense.run(
+                workspace, dense_masks, backend=options.backend, preset=options.mvs_preset,
+                device=options.device,
+            )
+    with timer("fusion"):
+        cloud = work / CLOUD
+        if not cloud.is_file():
+            fuse(workspace, cloud, masks_dir=dense_masks)
+
+    write_run_report(work, images, options, timer)
+    finish_output(work)
+    return work
+
+
+def write_run_report(work: Path, images: Path, options: RunOptions, timer: StageTimer) -> Path:
+    """Table 7 columns from this process's timings and the stages' own reports.
+
+    A resumed stage took no time in this process; its own report's total is used.
+    """
+    stage_reports = {
+        "frontend": _read_json(work / MASKS / mask_stage.REPORT),
+        "sfm": _read_json(work / SFM / SFM_REPORT),
+        "depth": _read_json(work / SFM / "dense" / MVS_REPORT),
+        "fusion": _read_json(work / FUSE_REPORT),
+    }
+    seconds = {}
+    for stage, report in stage_reports.items():
+        own = report.get("seconds", {})
+        total = own.get("total") if isinstance(own, dict) else None
+        if total is None:
+            total = timer.seconds.get(stage, 0.0)
+        seconds[stage] = round(float(total), 3)
+    seconds["total"] = round(sum(seconds.values()), 3)
+    n_images = int(stage_reports["frontend"].get("images", 0)) or 1
+    peaks = [r.get("peak_rss_mib") for r in stage_reports.values() if r.get("peak_rss_mib")]
+    report = {
+        "images": n_images,
+        "seconds": seconds,
+        "seconds_per_image": round(seconds["total"] / n_images, 3),
+        "registered_images": stage_reports["sfm"].get("registered_images"),
+        "points3D": stage_reports["sfm"].get("points3D"),
+        "points": stage_reports["fusion"].get("points"),
+        "peak_rss_mib": max(peaks + [peak_rss_mib()]),
+        "gpu_peak_mib": gpu_peak_mib(),
+        "output_gib": round(_folder_gib(work / SFM) + _folder_gib(work / CLOUD), 4),
+        "options": vars(options),
+    }
+    return write_json(work / RUN_REPORT, report)
