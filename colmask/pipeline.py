@@ -16,12 +16,14 @@ masks off per stage: the paper's Table 5 ablation.
 
 from __future__ import annotations
 
+import json
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from colmask import masks as mask_stage
+from colmask.errors import ColmaskError
 from colmask.files import finish_output, is_incomplete, prepare_output, write_json
 from colmask.report import StageTimer, gpu_peak_mib, peak_rss_mib
 
@@ -54,9 +56,12 @@ def finished(folder: Path, report: str) -> bool:
 
 
 def _read_json(path: Path) -> dict:
-    import json
-
     return json.loads(path.read_text()) if path.is_file() else {}
+
+
+def _as_json(obj: Any) -> Any:
+    """``obj`` as it reads back from a report (paths become strings, tuples lists)."""
+    return json.loads(json.dumps(obj, default=str))
 
 
 def _folder_gib(path: Path) -> float:
@@ -78,7 +83,12 @@ def run(
     from colmask.undistort import undistort_masks
 
     options = options or RunOptions()
-    images = Path(images)
+    images, work = Path(images), Path(work)
+    previous = _read_json(work / RUN_REPORT)
+    if previous and not overwrite and not is_incomplete(work):
+        if previous.get("options") == _as_json(vars(options)):
+            return work  # the same run, already complete: nothing to redo
+        raise ColmaskError(f"{work} holds a finished run with other options; pass --overwrite")
     work = prepare_output(work, overwrite=overwrite, inputs=[images])
     timer = StageTimer()
     masks_dir, sfm_dir = work / MASKS, work / SFM
@@ -155,3 +165,44 @@ def write_run_report(work: Path, images: Path, options: RunOptions, timer: Stage
         "options": vars(options),
     }
     return write_json(work / RUN_REPORT, report)
+
+
+def demo(
+    out: str | Path = "colmask-demo",
+    *,
+    preset: str = "crane-easy",
+    mvs_preset: str = "fast",
+    overwrite: bool = False,
+) -> Path:
+    """Synthesise ``preset`` into ``out/scene``, run everything into ``out/work``, and
+    evaluate against the ground truth; returns the report's path."""
+    from colmask import run_report, synth
+
+    out = Path(out)
+    scene, work = out / "scene", out / "work"
+    if overwrite:
+        shutil.rmtree(out, ignore_errors=True)
+    if not finished(scene / "gt", "meta.json") or is_incomplete(scene):
+        synth.generate(scene, preset=preset, seed=0)
+    run(scene / "images", work, RunOptions(mvs_preset=mvs_preset))
+    return run_report.write(work, scene / "images", evaluate_against_gt(work, scene / "gt"))
+
+
+def evaluate_against_gt(work: Path, gt: Path) -> dict[str, str]:
+    """Markdown tables of mask, sparse and dense quality against a synthetic sequence's GT."""
+    from colmask.evaluation import dense, sparse
+    from colmask.evaluation import masks as mask_eval
+    from colmask.markdown import table
+
+    m = mask_eval.evaluate(work / MASKS, gt / "masks", ignore=gt / "camera_mask.png")
+    keys = ["mIoU", "mDice", "mPrecision", "mRecall", "micro_IoU", "pixel_accuracy"]
+    out = {"Mask quality vs ground truth (paper Table 2 columns)":
+           table(keys, [[m[k] for k in keys]])}
+    s = sparse.evaluate(work / SFM / "sparse" / "0", gt / "sparse")
+    out["Camera poses vs ground truth"] = table(
+        list(s.keys())[:6], [[v for v in list(s.values())[:6]]]
+    )
+    d = dense.evaluate(work / CLOUD, gt / "scene.ply", occluder=gt / "occluder.ply")
+    out["Dense cloud vs ground truth"] = table(list(d.keys())[:8], [list(d.values())[:8]])
+    write_json(work / "evaluation.json", {"masks": m, "sparse": s, "dense": d})
+    return out

@@ -1,0 +1,60 @@
+"""``colmask run IMAGES -o WORK``: masks + sfm + mvs + fuse + report."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from colmask.cli.common import add_output
+from colmask.cli.masks import add_segmenter_args, segmenter_options
+
+
+def add_run_args(parser: argparse.ArgumentParser) -> None:
+    """Pipeline settings shared by ``run`` and ``compare``."""
+    parser.add_argument("--sfm-preset", default="paper", help="COLMAP settings (default: paper)")
+    parser.add_argument(
+        "--mvs-preset", default="paper", help="PatchMatch settings: paper (Table A1) or fast"
+    )
+    parser.add_argument("--backend", default="patchmatch", help="MVS backend (default: patchmatch)")
+    parser.add_argument("--camera-model", help="COLMAP camera model, e.g. PINHOLE")
+    parser.add_argument("--camera-params", help="known intrinsics, e.g. fx,fy,cx,cy")
+
+
+def add_parser(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "run", help="the whole job: masks, masked SfM, masked MVS, fusion, report",
+        description="Masks, mask-constrained SfM, masked PatchMatch MVS and mask-consistent "
+        "fusion, with WORK/report.md. Rerunning resumes after the last finished stage.",
+    )
+    parser.add_argument("images", type=Path, help="image folder (name order = temporal order)")
+    add_output(parser, help="work folder")
+    add_segmenter_args(parser)
+    parser.add_argument("--preset", default="paper", help="mask preset (default: paper)")
+    add_run_args(parser)
+    parser.add_argument("--no-sparse-masks", action="store_true", help="SfM without masks")
+    parser.add_argument("--no-dense-masks", action="store_true", help="MVS/fusion without masks")
+    parser.set_defaults(func=run)
+
+
+def run_options(args: argparse.Namespace, **overrides):
+    from colmask.pipeline import RunOptions
+
+    settings = dict(
+        segmenter=args.segmenter, segmenter_options=segmenter_options(args),
+        mask_preset=args.preset, sfm_preset=args.sfm_preset, mvs_preset=args.mvs_preset,
+        backend=args.backend, device=args.device or "cpu", camera_model=args.camera_model,
+        camera_params=args.camera_params,
+    )
+    settings.update(overrides)
+    return RunOptions(**settings)
+
+
+def run(args: argparse.Namespace) -> int:
+    from colmask import pipeline, run_report
+
+    options = run_options(
+        args, sparse_masks=not args.no_sparse_masks, dense_masks=not args.no_dense_masks
+    )
+    work = pipeline.run(args.images, args.out, options, overwrite=args.overwrite)
+    print(run_report.write(work, args.images))
+    return 0
