@@ -85,7 +85,7 @@ def check_same_frame(depth_size: tuple[int, int], image_size: tuple[int, int], w
         )
 
 
-def _read_validity(path: Path, image_size: tuple[int, int]) -> np.ndarray:
+def read_validity(path: Path, image_size: tuple[int, int]) -> np.ndarray:
     valid = read_mask(path)
     if (valid.shape[1], valid.shape[0]) != tuple(image_size):
         raise ColmaskError(
@@ -178,7 +178,7 @@ def mask_colmap_maps(
                     f"photometric and geometric maps of {name} differ in size; "
                     "one fusion mask cannot match both"
                 )
-            image_valid = _read_validity(masks_dir / colmap_mask_name(name), sizes[name])
+            image_valid = read_validity(masks_dir / colmap_mask_name(name), sizes[name])
             if not write:
                 continue
             valid = mask_to_depth_size(image_valid, depth_size, rule="centre")
@@ -287,7 +287,7 @@ class OpenMVSDepthFilter(DepthFilter):
         basenames: dict[str, str] = {}
         for path in dmaps:
             data = read_dmap(path)
-            _read_validity(_openmvs_mask_path(masks_dir, data.image_path), data.image_size)
+            read_validity(_openmvs_mask_path(masks_dir, data.image_path), data.image_size)
             check_same_frame(data.depth_size, data.image_size, f"depth map {path}")
             mask_name = openmvs_mask_name(PurePosixPath(data.image_path.replace("\\", "/")).name)
             if basenames.setdefault(mask_name, data.image_path) != data.image_path:
@@ -298,7 +298,7 @@ class OpenMVSDepthFilter(DepthFilter):
         total = zeroed = 0
         for path in dmaps:
             data = read_dmap(path)
-            valid_image = _read_validity(
+            valid_image = read_validity(
                 _openmvs_mask_path(masks_dir, data.image_path), data.image_size
             )
             valid = mask_to_depth_size(valid_image, data.depth_size, rule="opencv")

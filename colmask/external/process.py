@@ -1,0 +1,82 @@
+"""Finding and running external binaries: clear errors with the tail of their output."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+from colmask.errors import ColmaskError
+
+TAIL_CHARS = 1500
+
+
+def resolve_binary(given: str | os.PathLike | None, env: str, default: str, what: str) -> Path:
+    """``given``, else ``$env``, else ``default`` on PATH; a missing one says how to point at it."""
+    candidate = given or os.environ.get(env) or shutil.which(default)
+    hint = f"pass its path as an option or set {env}"
+    if not candidate:
+        raise ColmaskError(f"{what} binary {default!r} not found on PATH; {hint}")
+    path = Path(candidate)
+    if not path.is_file():
+        found = shutil.which(str(candidate))
+        if found is None:
+            raise ColmaskError(f"{what} binary not found: {candidate}; {hint}")
+        path = Path(found)
+    if not os.access(path, os.X_OK):
+        raise ColmaskError(f"{what} binary {path} is not executable")
+    return path
+
+
+def tail(text: str, limit: int = TAIL_CHARS) -> str:
+    text = text.strip()
+    return text if len(text) <= limit else "..." + text[-limit:]
+
+
+def _failure(what: str, cmd: Sequence[str], code: int, stderr: str, stdout: str) -> ColmaskError:
+    shown = tail(stderr) or tail(stdout) or "(no output)"
+    return ColmaskError(
+        f"{what} failed (exit code {code}): {' '.join(map(str, cmd))}; output tail: "
+        + shown.replace("\n", " | ")
+    )
+
+
+def run_binary(
+    cmd: Sequence[str | os.PathLike], what: str, log_dir: Path, *,
+    on_line: Callable[[str], None] | None = None, timeout_s: float | None = None,
+    cwd: Path | None = None,
+) -> None:
+    """Run ``cmd``; stdout and stderr go to ``log_dir/<name>.{stdout,stderr}.log``.
+
+    ``on_line`` sees each stdout line as it arrives (the binary keeps running
+    meanwhile). A non-zero exit raises with the tail of stderr (or stdout).
+    """
+    cmd = [str(c) for c in cmd]
+    log_dir.mkdir(parents=True, exist_ok=True)
+    stem = Path(cmd[0]).name
+    out_log, err_log = log_dir / f"{stem}.stdout.log", log_dir / f"{stem}.stderr.log"
+    try:
+        with open(out_log, "w") as out_f, open(err_log, "w") as err_f:
+            proc = subprocess.Popen(
+                cmd, stdout=subprocess.PIPE, stderr=err_f, text=True, bufsize=1, cwd=cwd,
+            )
+            try:
+                assert proc.stdout is not None
+                for line in proc.stdout:
+                    out_f.write(line)
+                    if on_line is not None:
+                        on_line(line.rstrip("\n"))
+                code = proc.wait(timeout=timeout_s)
+            except BaseException:
+                proc.kill()
+                proc.wait()
+                raise
+    except subprocess.TimeoutExpired as exc:
+        raise ColmaskError(f"{what} did not finish within {timeout_s} s: {' '.join(cmd)}") from exc
+    except OSError as exc:
+        raise ColmaskError(f"cannot run {what} ({cmd[0]}): {exc.strerror or exc}") from exc
+    if code != 0:
+        raise _failure(what, cmd, code, err_log.read_text(errors="replace"),
+                       out_log.read_text(errors="replace"))
