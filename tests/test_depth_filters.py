@@ -233,10 +233,11 @@ def test_pycolmap_stereo_fusion_respects_filter(scene, tmp_path):
 
     out = filter_depth(scene.workspace, scene.masks, tmp_path / "out")
     raw_ply, filtered_ply, masked_ply = (tmp_path / f"{k}.ply" for k in ("raw", "filt", "mask"))
-    pycolmap.stereo_fusion(raw_ply, scene.workspace, output_type="PLY")
-    pycolmap.stereo_fusion(filtered_ply, out, output_type="PLY")
+    one = pycolmap.StereoFusionOptions(num_threads=1)  # threaded fusion is not deterministic
+    pycolmap.stereo_fusion(raw_ply, scene.workspace, output_type="PLY", options=one)
+    pycolmap.stereo_fusion(filtered_ply, out, output_type="PLY", options=one)
     # the fusion masks alone, on the unfiltered maps, exclude the same pixels
-    options = pycolmap.StereoFusionOptions(mask_path=str(out / "masks"))
+    options = pycolmap.StereoFusionOptions(mask_path=str(out / "masks"), num_threads=1)
     pycolmap.stereo_fusion(masked_ply, scene.workspace, output_type="PLY", options=options)
     n_raw, inside_raw = _points_in_rect(raw_ply, scene)
     n_filt, inside_filt = _points_in_rect(filtered_ply, scene)
@@ -244,6 +245,73 @@ def test_pycolmap_stereo_fusion_respects_filter(scene, tmp_path):
     assert inside_raw > 20  # without masks the occluder footprint is reconstructed
     assert n_filt > 0.5 * (n_raw - inside_raw) and inside_filt == 0
     assert n_mask > 0.5 * (n_raw - inside_raw) and inside_mask == 0
+    # zeroed maps and fusion masks exclude exactly the same pixels: the same cloud
+    assert _same_cloud(filtered_ply, masked_ply)
+
+
+def _same_cloud(a: Path, b: Path) -> bool:
+    xa, xb = read_ply_xyz(a), read_ply_xyz(b)
+    return len(xa) == len(xb) and np.allclose(np.sort(xa, 0), np.sort(xb, 0), atol=1e-6)
+
+
+@pytest.mark.slow
+def test_fusion_masks_match_zeroed_pixels_at_half_resolution(tmp_path):
+    import pycolmap
+
+    scene = build_plane_workspace(tmp_path, depth_scale=2)
+    out = filter_depth(scene.workspace, scene.masks, tmp_path / "out")
+    pycolmap.stereo_fusion(tmp_path / "f.ply", out, output_type="PLY",
+                           options=pycolmap.StereoFusionOptions(num_threads=1))
+    options = pycolmap.StereoFusionOptions(mask_path=str(out / "masks"), num_threads=1)
+    pycolmap.stereo_fusion(tmp_path / "m.ply", scene.workspace, output_type="PLY",
+                           options=options)
+    assert len(read_ply_xyz(tmp_path / "f.ply")) > 100
+    assert _same_cloud(tmp_path / "f.ply", tmp_path / "m.ply")
+
+
+def _crane_workspace(crane_small: Path, root: Path) -> Path:
+    """An undistorted workspace of the true cameras with the TRUE depth maps of crane-small."""
+    import pycolmap
+
+    ws = root / "dense"
+    (ws / "stereo").mkdir(parents=True)
+    (ws / "images").symlink_to(crane_small / "images")
+    (ws / "sparse").symlink_to(crane_small / "gt" / "sparse")
+    rec = pycolmap.Reconstruction(str(ws / "sparse"))
+    names = []
+    for image in rec.images.values():
+        K = rec.cameras[image.camera_id].calibration_matrix()
+        depth = np.load(crane_small / "gt" / "depth" / f"{Path(image.name).stem}.npy")
+        h, w = depth.shape
+        xs, ys = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
+        rays = np.stack([xs, ys, np.ones_like(xs)], -1) @ np.linalg.inv(K).T
+        points = rays * depth[..., None]
+        normal = np.cross(np.gradient(points, axis=0), np.gradient(points, axis=1))
+        normal /= np.linalg.norm(normal, axis=2, keepdims=True) + 1e-12
+        normal *= -np.sign(np.sum(normal * rays, 2, keepdims=True))  # face the camera
+        write_array(depth_map_path(ws, image.name), depth)
+        write_array(normal_map_path(ws, image.name), normal.astype(np.float32))
+        names.append(image.name)
+    (ws / "stereo" / "fusion.cfg").write_text("".join(f"{n}\n" for n in sorted(names)))
+    return ws
+
+
+@pytest.mark.slow
+def test_crane_small_true_depth_filter_and_fusion(crane_small, tmp_path):
+    import pycolmap
+
+    ws = _crane_workspace(crane_small, tmp_path)
+    masks = crane_small / "gt" / "masks"
+    out = filter_depth(ws, masks, tmp_path / "out")
+    plys = {k: tmp_path / f"{k}.ply" for k in ("raw", "filt", "mask")}
+    one = pycolmap.StereoFusionOptions(num_threads=1)  # threaded fusion is not deterministic
+    pycolmap.stereo_fusion(plys["raw"], ws, output_type="PLY", options=one)
+    pycolmap.stereo_fusion(plys["filt"], out, output_type="PLY", options=one)
+    masked = pycolmap.StereoFusionOptions(mask_path=str(out / "masks"), num_threads=1)
+    pycolmap.stereo_fusion(plys["mask"], ws, output_type="PLY", options=masked)
+    n_raw, n_filt = len(read_ply_xyz(plys["raw"])), len(read_ply_xyz(plys["filt"]))
+    assert 0.5 * n_raw < n_filt < n_raw  # the occluders' pixels are gone, the rest stays
+    assert _same_cloud(plys["filt"], plys["mask"])
 
 
 @pytest.mark.integration
@@ -270,3 +338,4 @@ def test_debian_colmap_stereo_fusion_respects_filter(scene, tmp_path):
     assert inside_raw > 20
     assert n_filt > 0.5 * (n_raw - inside_raw) and inside_filt == 0
     assert n_mask > 0.5 * (n_raw - inside_raw) and inside_mask == 0
+    assert _same_cloud(tmp_path / "filt.ply", tmp_path / "mask.ply")
