@@ -11,6 +11,7 @@ from __future__ import annotations
 import shutil
 import sqlite3
 import subprocess
+import sys
 from contextlib import closing
 from pathlib import Path
 
@@ -113,8 +114,9 @@ def test_apply_masks_on_a_colmap_38_database(masked_workflow, tmp_path):
     colmap("sequential_matcher", "--database_path", str(plain), *MATCH, cwd=tmp_path)
     assert keypoints_on_invalid_pixels(plain, masks) > 0
     before = plain.read_bytes()
-    run = subprocess.run(["colmask", "apply-masks", str(plain), "--masks", str(masks),
-                          "-o", str(tmp_path / "masked.db")], capture_output=True, text=True)
+    run = subprocess.run(
+        [sys.executable, "-m", "colmask", "apply-masks", str(plain), "--masks", str(masks),
+         "-o", str(tmp_path / "masked.db")], capture_output=True, text=True)
     assert run.returncode == 0, run.stderr
     assert plain.read_bytes() == before
     assert keypoints_on_invalid_pixels(tmp_path / "masked.db", masks) == 0
