@@ -86,6 +86,15 @@ def _aligned_clouds(report: Path, works: dict[str, Path], slugs: dict[str, str],
     return out
 
 
+def _has_dense_evaluation(notes: _Notes) -> bool:
+    import importlib.util
+
+    if importlib.util.find_spec("colmask.evaluation.dense") is None:
+        notes.append("no dense table: colmask.evaluation.dense is not installed")
+        return False
+    return True
+
+
 def _viewer(reference: Path) -> np.ndarray | None:
     centres = ct.camera_centres(reference)
     return np.mean(list(centres.values()), axis=0) if centres else None
@@ -152,7 +161,7 @@ def build(
         alignment = (f"clouds aligned to the {ref_label} frame by a Sim(3) on camera centres "
                      "(images matched by name)")
         scene = gt / "scene.ply" if gt is not None else None
-        if clouds and scene is not None and scene.is_file():
+        if clouds and scene is not None and scene.is_file() and _has_dense_evaluation(notes):
             tables["dense"] = _rows(clouds, lambda c: ct.dense_row(c, gt, tolerances), notes,
                                     "dense")
         if clouds:
