@@ -293,3 +293,13 @@ def test_openmvs_dmap_of_another_image_size(scene, tmp_path):
                                               "\"$3/depth0000.dmap\"\n")
     with pytest.raises(ColmaskError, match="made for a 80x60 px image but frame_000.png is 64x48"):
         OpenMVSBackend(openmvs_bin=str(folder)).run(scene.workspace, scene.masks)
+
+
+def test_binary_timeout_kills_a_silent_binary(tmp_path):
+    from colmask.external.process import run_binary
+
+    script = tmp_path / "hang.sh"
+    script.write_text("#!/bin/sh\nsleep 30\necho never\n")  # a child holds stdout
+    script.chmod(0o755)
+    with pytest.raises(ColmaskError, match="did not finish within 0.5 s"):
+        run_binary([script], "hang", tmp_path / "logs", timeout_s=0.5)

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
+import signal
 import subprocess
+import threading
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -51,7 +54,8 @@ def run_binary(
     """Run ``cmd``; stdout and stderr go to ``log_dir/<name>.{stdout,stderr}.log``.
 
     ``on_line`` sees each stdout line as it arrives (the binary keeps running
-    meanwhile). A non-zero exit raises with the tail of stderr (or stdout).
+    meanwhile). A non-zero exit raises with the tail of stderr (or stdout);
+    past ``timeout_s`` the binary is killed, even one that prints nothing.
     """
     cmd = [str(c) for c in cmd]
     log_dir.mkdir(parents=True, exist_ok=True)
@@ -61,22 +65,39 @@ def run_binary(
         with open(out_log, "w") as out_f, open(err_log, "w") as err_f:
             proc = subprocess.Popen(
                 cmd, stdout=subprocess.PIPE, stderr=err_f, text=True, bufsize=1, cwd=cwd,
+                start_new_session=True,  # its own process group: a kill reaches its children
             )
+            expired = threading.Event()
+
+            def kill() -> None:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(proc.pid, signal.SIGKILL)
+
+            def expire() -> None:
+                expired.set()
+                kill()
+
+            timer = None if timeout_s is None else threading.Timer(timeout_s, expire)
+            if timer is not None:
+                timer.start()
             try:
                 assert proc.stdout is not None
                 for line in proc.stdout:
                     out_f.write(line)
                     if on_line is not None:
                         on_line(line.rstrip("\n"))
-                code = proc.wait(timeout=timeout_s)
+                code = proc.wait()
             except BaseException:
-                proc.kill()
+                kill()
                 proc.wait()
                 raise
-    except subprocess.TimeoutExpired as exc:
-        raise ColmaskError(f"{what} did not finish within {timeout_s} s: {' '.join(cmd)}") from exc
+            finally:
+                if timer is not None:
+                    timer.cancel()
     except OSError as exc:
         raise ColmaskError(f"cannot run {what} ({cmd[0]}): {exc.strerror or exc}") from exc
+    if expired.is_set():
+        raise ColmaskError(f"{what} did not finish within {timeout_s} s: {' '.join(cmd)}")
     if code != 0:
         raise _failure(what, cmd, code, err_log.read_text(errors="replace"),
                        out_log.read_text(errors="replace"))
