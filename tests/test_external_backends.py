@@ -115,6 +115,9 @@ def test_apd_backend_end_to_end_with_stand_in(scene, tmp_path):
     # the stand-in deleted its maps after fusing, as APD does: colmask collected them first
     assert (apd_out / "APD.ply").is_file()
     assert not list(apd_out.rglob("*.dmb")) and not list(apd_out.rglob("*.bin"))
+    # APD's own fusion got the masks as blocks/mask_<i>.jpg
+    apd_cloud = read_ply_xyz(apd_out / "APD.ply")
+    assert len(apd_cloud) > 100 and not in_rect(apd_cloud, scene.masked_rect, 0.25).any()
     _check_maps(scene)  # right cameras (depths match the plane) and world -> camera normals
     assert (stereo / "fusion.cfg").read_text().split() == scene.names
     assert (scene.workspace / "apd" / "colmask-done").is_file()
@@ -303,3 +306,11 @@ def test_binary_timeout_kills_a_silent_binary(tmp_path):
     script.chmod(0o755)
     with pytest.raises(ColmaskError, match="did not finish within 0.5 s"):
         run_binary([script], "hang", tmp_path / "logs", timeout_s=0.5)
+
+
+def test_apd_bad_mask_fails_before_the_run(scene, tmp_path, monkeypatch):
+    fake = stand_in(tmp_path / "bin", "fake_apd.py", "APD")
+    monkeypatch.setenv("FAKE_APD_EXIT", "5")  # a run would fail with exit code 5 instead
+    (scene.masks / colmap_mask_name(scene.names[2])).unlink()
+    with pytest.raises(ColmaskError, match="mask not found: .*frame_002.png.png"):
+        ApdMvsBackend(apd_binary=str(fake)).run(scene.workspace, scene.masks)

@@ -9,7 +9,8 @@ Steps: the undistorted workspace is converted to APD's input layout under
 with view scores from the sparse model, ``names.txt`` = index -> image name);
 ``APD WORKSPACE/apd [gpu]`` runs; its depth and normal maps are collected while
 it runs, because after fusing it deletes them (hard links made on each
-``Processing image: N done!`` line keep the data); they become
+``Processing image: N done!`` line keep the data); the masks also go to
+``apd/blocks/mask_<i>.jpg``, which APD's own fusion reads; the maps become
 ``stereo/depth_maps|normal_maps/<name>.geometric.bin`` (normals rotated from
 APD's world frame into the camera frame); APD's own cloud stays in
 ``apd/APD/APD.ply``. Fusion is then colmask's (``colmask fuse --masks``).
@@ -28,12 +29,13 @@ import cv2
 import numpy as np
 
 from colmask import apd_io
-from colmask.depth_filters import check_same_frame, mask_colmap_maps
+from colmask.depth_filters import check_same_frame, mask_colmap_maps, read_validity
 from colmask.depth_maps import depth_map_path, normal_map_path, write_array
 from colmask.errors import ColmaskError
 from colmask.external.process import resolve_binary, run_binary
 from colmask.files import write_text
 from colmask.interfaces import MVSBackend
+from colmask.mask_files import colmap_mask_name
 
 ENV = "COLMASK_APD_MVS"
 DONE_LINE = re.compile(r"Processing image:\s*(\d+)\s*done")
@@ -135,6 +137,21 @@ def _write_jpg(src: Path, dst: Path) -> None:
         raise ColmaskError(f"cannot decode image {src}")
     if not cv2.imwrite(str(dst), image, [cv2.IMWRITE_JPEG_QUALITY, 98]):
         raise ColmaskError(f"could not encode {dst}")
+
+
+def write_fusion_blocks(apd: ApdInput, masks_dir: Path) -> None:
+    """``blocks/mask_<i>.jpg``: APD's only mask input, read by its own fusion (< 128 skipped).
+
+    It affects APD's ``APD.ply`` only (reference pixels); colmask's maps are masked anyway.
+    JPEG at quality 100 keeps 0/255 masks well clear of the 128 threshold.
+    """
+    for i, name in enumerate(apd.names):
+        valid = read_validity(masks_dir / colmap_mask_name(name), apd.size)
+        path = apd.folder / "blocks" / f"mask_{i}.jpg"  # APD does not zero-pad this id
+        path.parent.mkdir(parents=True, exist_ok=True)
+        if not cv2.imwrite(str(path), np.where(valid, 255, 0).astype(np.uint8),
+                           [cv2.IMWRITE_JPEG_QUALITY, 100]):
+            raise ColmaskError(f"could not encode {path}")
 
 
 class _Collector:
@@ -248,6 +265,8 @@ class ApdMvsBackend(MVSBackend):
         if folder.exists():  # start clean so that stale maps cannot leak in
             shutil.rmtree(folder)
         apd = export_apd_input(workspace, folder, self.options.max_sources, self.depth_range)
+        if masks_dir is not None:  # checked now, before the long run
+            write_fusion_blocks(apd, Path(masks_dir))
         keep = folder / "collected"
         run_binary(
             [binary, folder, str(self.options.gpu_index)], "APD-MVS", folder,

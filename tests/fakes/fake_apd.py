@@ -12,7 +12,8 @@ the real binary is everything colmask depends on, written from
   ``APD/%08d/depths.dmb`` (float32 z), ``normals.dmb`` (float32 x3, WORLD
   frame), ``weak.bin`` (uint8), ``selected_views.bin`` (int32) in place, and
   printing ``Processing image: %08d done!`` after each, flushed;
-- writes ``APD/APD.ply`` (binary, float xyz + uchar diffuse_blue/green/red);
+- writes ``APD/APD.ply`` (binary, float xyz + uchar diffuse_blue/green/red),
+  skipping reference pixels < 128 in ``blocks/mask_<id>.jpg`` if ``blocks/`` exists;
 - then deletes the four map files of every view, as the real ``main()`` does.
 
 ``FAKE_APD_EXIT=N``: print an error on stderr and exit N before doing anything.
@@ -117,7 +118,11 @@ def main(argv: list[str]) -> int:
                 write_mat(folder / "selected_views.bin", np.full((h, w), bits, "<i4"), 4)
                 print(f"Processing image: {ref:08d} done!", flush=True)
                 if _round == rounds - 1 and _pass == 3:
-                    clouds.append(points[~outside.ravel()])
+                    keep = ~outside.ravel()
+                    if (dense / "blocks").is_dir():
+                        block = cv2.imread(str(dense / "blocks" / f"mask_{ref}.jpg"), 0)
+                        keep &= block.ravel() >= 128
+                    clouds.append(points[keep])
         print(f"Round: {_round} done")
     # "fusion": read every final map back, then write the cloud
     for ref, _ in problems:
