@@ -178,8 +178,11 @@ def run_methods(images: Path, report: Path, methods: list[Method]) -> list[dict[
     return results
 
 
-def _prepare(report: Path, images: Path, overwrite: bool) -> Path:
-    """A compare report folder is resumable: an earlier report is reused method by method."""
+def _prepare(report: Path, images: Path, methods: list[Method], overwrite: bool) -> Path:
+    """A compare report folder is resumable: an earlier report is reused method by method.
+
+    Everything that would refuse the rerun is checked before anything is touched.
+    """
     previous = report / COMPARE_JSON
     if previous.is_file() and not overwrite:
         ran_on = json.loads(previous.read_text()).get("images")
@@ -188,6 +191,8 @@ def _prepare(report: Path, images: Path, overwrite: bool) -> Path:
                 f"{report} compares another image folder ({ran_on}); pass --overwrite "
                 "or choose another -o"
             )
+        for method in methods:
+            method_state(report / METHODS / method.slug, method)
         (report / INCOMPLETE).touch()  # prepare_output then keeps it as a resumed run
     return prepare_output(report, overwrite=overwrite, inputs=[images])
 
@@ -219,7 +224,7 @@ def compare(
         raise ColmaskError(f"ground-truth folder not found: {gt}")
     methods = plan(segmenters, base or RunOptions(), gt=gt, ablation=ablation,
                    segmenter_options=segmenter_options)
-    report = _prepare(Path(report), images, overwrite)
+    report = _prepare(Path(report), images, methods, overwrite)
     statuses = run_methods(images, report, methods)
     summary = {
         "images": str(images.resolve()),

@@ -220,6 +220,7 @@ class Exploding(Segmenter):
 
 
 def test_one_failing_method_keeps_the_others_and_a_rerun_reuses_them(tmp_path, images, gt):
+    pytest.importorskip("colmask.dense.fusion", reason="pipeline.run needs the fusion stage")
     report = tmp_path / "report"
     base = RunOptions(sfm_preset="fast", mvs_preset="fast")
     none = compare.plan(["none"], base)[0]
