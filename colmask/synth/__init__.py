@@ -33,7 +33,14 @@ from colmask.synth.camera_path import (
     ground_footprint,
     intrinsics,
 )
-from colmask.synth.ground_truth import visible, write_npy, write_ply, write_sparse
+from colmask.synth.ground_truth import (
+    SurfaceSamples,
+    view_box,
+    visible,
+    write_npy,
+    write_ply,
+    write_sparse,
+)
 from colmask.synth.mesh import Mesh
 from colmask.synth.occluders import HookState, hook_motion, hook_rig
 from colmask.synth.presets import PRESETS, SynthOptions, resolve
@@ -121,6 +128,8 @@ def generate(out: str | os.PathLike, preset: str = "crane-small", seed: int = 0,
     scene_points, scene_tri, scene_bary = site.mesh.sample(options.scene_points, sample_rng,
                                                            site.on_site)
     scene_views = np.zeros(len(scene_points), np.int32)
+    track_index, scene_index = SurfaceSamples(track_points), SurfaceSamples(scene_points)
+    top_m = float(site.mesh.vertices[:, 2].max())
     observations, occluder_points, occluder_colors, records = [], [], [], []
     names = [frame_name(i) for i in range(options.frames)]
 
@@ -145,9 +154,14 @@ def generate(out: str | os.PathLike, preset: str = "crane-small", seed: int = 0,
         write_npy(gt / "depth" / f"{Path(names[i]).stem}.npy", frame.depth)
 
         rotation, translation = path.rotation[i], path.translation[i]
-        observations.append(visible(track_points, rotation, translation, k, frame.depth, ~invalid))
-        seen, _ = visible(scene_points, rotation, translation, k, frame.depth, ~invalid)
-        scene_views[seen] += 1
+        box = view_box(rotation, translation, k, width, height, top_m)
+        near = track_index.within(box)
+        seen, xy = visible(track_points[near], rotation, translation, k, frame.depth, ~invalid)
+        order = np.argsort(near[seen], kind="stable")  # keypoints in point order, as before
+        observations.append((near[seen][order], xy[order]))
+        near = scene_index.within(box)
+        seen, _ = visible(scene_points[near], rotation, translation, k, frame.depth, ~invalid)
+        scene_views[near[seen]] += 1
         occ_points, occ_tri, occ_bary = rig.sample(options.occluder_points_per_frame, sample_rng)
         occluder_points.append(occ_points)
         occluder_colors.append(_albedo_srgb(bank, rig, occ_tri, occ_bary, 0.01))

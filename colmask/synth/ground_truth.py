@@ -15,6 +15,33 @@ DEPTH_TOLERANCE_REL = 0.005
 DEPTH_TOLERANCE_M = 0.03
 
 
+class SurfaceSamples:
+    """Surface points [N x 3] m sorted by x, so one frame's candidates are a slice."""
+
+    def __init__(self, points: np.ndarray):
+        self.order = np.argsort(points[:, 0], kind="stable")
+        self.points = points[self.order]
+
+    def within(self, box: np.ndarray) -> np.ndarray:
+        """Indices (into the original order) of points inside (xmin, ymin, xmax, ymax)."""
+        lo, hi = np.searchsorted(self.points[:, 0], [box[0], box[2]])
+        y = self.points[lo:hi, 1]
+        return self.order[lo:hi][(y >= box[1]) & (y <= box[3])]
+
+
+def view_box(rotation: np.ndarray, translation: np.ndarray, k: np.ndarray, width: int,
+             height: int, top_m: float) -> np.ndarray:
+    """(xmin, ymin, xmax, ymax) m of the frustum of a downward camera between z = 0 and
+    z = ``top_m`` (the tallest structure)."""
+    corners = np.array([[0, 0, 1], [width, 0, 1], [0, height, 1], [width, height, 1]],
+                       np.float64) @ np.linalg.inv(k).T @ rotation
+    centre = -rotation.T @ translation
+    points = [centre[:2] + corners[:, :2] * ((z - centre[2]) / corners[:, 2:3])
+              for z in (0.0, top_m)]
+    points = np.concatenate(points)
+    return np.concatenate([points.min(0) - 0.5, points.max(0) + 0.5])
+
+
 def visible(points: np.ndarray, rotation: np.ndarray, translation: np.ndarray, k: np.ndarray,
             depth: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Which of [N x 3] world points one camera sees: not behind the frame, not hidden by

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 import open3d as o3d
 
@@ -18,7 +19,7 @@ from colmask.synth.textures import MaterialBank
 
 INVALID = o3d.t.geometry.RaycastingScene.INVALID_ID
 #: direction toward the sun (azimuth 135 deg, elevation 50 deg); sky light is the ambient term
-SUN = np.array([np.cos(np.radians(50)) * np.cos(np.radians(135)),
+SUN = np.float32([np.cos(np.radians(50)) * np.cos(np.radians(135)),
                 np.cos(np.radians(50)) * np.sin(np.radians(135)), np.sin(np.radians(50))])
 AMBIENT, DIRECT = 0.35, 0.75
 
@@ -41,6 +42,26 @@ def _scene(mesh: Mesh) -> o3d.t.geometry.RaycastingScene:
     return scene
 
 
+class _Surfaces:
+    """Per-triangle shading terms, precomputed so each pixel needs one gather of each.
+
+    Every visible face of the site and the rig faces the camera (closed boxes; ground,
+    roads and paint face up), so one-sided Lambert with the stored normal is exact.
+    uv: [T x 6] float32, corner-0 uv and the two edge vectors (m); lit / shaded: [T x 3]
+    tint x (sky + sun) and tint x sky; sunny: [T] bool, faces the sun at all.
+    """
+
+    def __init__(self, mesh: Mesh):
+        uvs = mesh.uvs.astype(np.float32)
+        self.uv = np.concatenate([uvs[:, 0], uvs[:, 1] - uvs[:, 0], uvs[:, 2] - uvs[:, 0]], 1)
+        self.material = mesh.material.astype(np.int32)
+        self.normals = mesh.normals.astype(np.float32)
+        lambert = np.clip(self.normals @ SUN, 0.0, None).astype(np.float32)
+        self.lit = mesh.tint * (AMBIENT + DIRECT * lambert)[:, None]
+        self.shaded = mesh.tint * AMBIENT
+        self.sunny = lambert > 0
+
+
 class Renderer:
     """Renders a fixed site from any pose; ``k``: [3 x 3] intrinsics, images ``width`` x
     ``height`` px; ``noise``: [N x N] albedo variation over the site, ``noise_cell_m`` per cell,
@@ -50,31 +71,38 @@ class Renderer:
                  noise: np.ndarray, noise_origin, noise_cell_m: float, shadows: bool = True):
         self.site, self.bank, self.k = site, bank, k
         self.width, self.height = width, height
-        self.noise, self.noise_cell_m = noise, noise_cell_m
+        self.noise, self.noise_cell_m = noise.astype(np.float32), noise_cell_m
         self.noise_origin = np.asarray(noise_origin, np.float32)
         self.shadows = shadows
         self.scene = _scene(site)
-        self.site_normals = site.normals.astype(np.float32)
+        self.surfaces = _Surfaces(site)
         # rays through pixel centres (col + 0.5, row + 0.5); z = 1, so t_hit is the z-depth
         cols, rows = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
         self.rays_in_cam = np.stack(
             [(cols - k[0, 2]) / k[0, 0], (rows - k[1, 2]) / k[1, 1], np.ones_like(cols)], axis=-1
         ).reshape(-1, 3).astype(np.float32)
 
+    def rays(self, rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
+        """[H*W x 6] float32 Open3D rays (origin, direction) of cam_from_world
+        (rotation [3 x 3], translation [3]), row-major pixel order."""
+        # cv2.transform applies the 3 x 3 world_from_cam = R^T to every ray, SIMD and threaded
+        dirs = cv2.transform(self.rays_in_cam[:, None], rotation.T.astype(np.float32))[:, 0]
+        centre = np.broadcast_to((-rotation.T @ translation).astype(np.float32), dirs.shape)
+        return np.hstack([centre, dirs])
+
     def render(self, rotation: np.ndarray, translation: np.ndarray,
                occluders: Mesh | None) -> Frame:
         """rotation [3 x 3], translation [3]: cam_from_world of this frame."""
-        centre = -rotation.T @ translation
-        dirs = self.rays_in_cam @ rotation.astype(np.float32)  # world directions, R^T d per row
-        rays = np.concatenate([np.broadcast_to(centre.astype(np.float32), dirs.shape), dirs], 1)
+        rays = self.rays(rotation, translation)
         hits = self.scene.cast_rays(o3d.core.Tensor(rays))
         depth = hits["t_hit"].numpy()
         prim = hits["primitive_ids"].numpy()
         hit = prim != INVALID
+        every = bool(hit.all())  # the surroundings usually catch every ray: skip the masking
         radiance = np.zeros((len(rays), 3), np.float32)
-        radiance[hit] = self._shade(self.site, self.site_normals, prim[hit],
-                                    hits["primitive_uvs"].numpy()[hit], centre, dirs[hit],
-                                    depth[hit], world_noise=True)
+        sel = slice(None) if every else hit
+        radiance[sel] = self._shade(self.surfaces, prim[sel], hits["primitive_uvs"].numpy()[sel],
+                                    rays[sel], depth[sel], site=True)
         occluder = np.zeros(len(rays), bool)
         if occluders is not None and len(occluders):
             occ = _scene(occluders).cast_rays(o3d.core.Tensor(rays))
@@ -82,51 +110,44 @@ class Renderer:
             occ_depth = occ["t_hit"].numpy()
             occluder = (occ_prim != INVALID) & (~hit | (occ_depth < depth))
             radiance[occluder] = self._shade(
-                occluders, occluders.normals.astype(np.float32), occ_prim[occluder],
-                occ["primitive_uvs"].numpy()[occluder], centre, dirs[occluder],
-                occ_depth[occluder], world_noise=False,
+                _Surfaces(occluders), occ_prim[occluder], occ["primitive_uvs"].numpy()[occluder],
+                rays[occluder], occ_depth[occluder], site=False,
             )
         shape = (self.height, self.width)
-        return Frame(radiance.reshape(*shape, 3), np.where(hit, depth, 0).reshape(shape)
-                     .astype(np.float32), occluder.reshape(shape))
+        if not every:
+            depth = np.where(hit, depth, 0)
+        return Frame(radiance.reshape(*shape, 3), depth.reshape(shape).astype(np.float32),
+                     occluder.reshape(shape))
 
-    def _shade(self, mesh: Mesh, normals, prim, bary, centre, dirs, depth, world_noise):
+    def _shade(self, surfaces: _Surfaces, prim, bary, rays, depth, site: bool):
         """Albedo x (sky + sun Lambert) for N hits: prim [N], bary [N x 2] (Open3D's (u, v):
-        point = (1 - u - v) a + u b + v c), dirs [N x 3] ray directions, depth [N] m."""
-        uv_corners = mesh.uvs[prim]
-        a = bary[:, :1]
-        b = bary[:, 1:]
-        uv = (1 - a - b) * uv_corners[:, 0] + a * uv_corners[:, 1] + b * uv_corners[:, 2]
-        footprint = depth / self.k[0, 0]  # metres one pixel covers, head-on
-        albedo = self.bank.sample(mesh.material[prim].astype(np.int64), uv, footprint)
-        albedo *= mesh.tint[prim]
-        points = centre.astype(np.float32) + dirs * depth[:, None]
-        if world_noise:
-            albedo *= self._noise_at(points)[:, None]
-        n = normals[prim]
-        facing = np.einsum("ij,ij->i", n, dirs)
-        n = np.where(facing[:, None] > 0, -n, n)  # two-sided faces
-        lambert = np.clip(n @ SUN.astype(np.float32), 0.0, None)
-        if world_noise and self.shadows:
-            lit = np.flatnonzero(lambert > 0)
-            origins = points[lit] + n[lit] * 0.02
-            shadow_rays = np.concatenate(
-                [origins, np.broadcast_to(SUN.astype(np.float32), origins.shape)], 1)
-            blocked = self.scene.test_occlusions(o3d.core.Tensor(shadow_rays)).numpy()
-            lambert[lit[blocked]] = 0.0
-        return albedo * (AMBIENT + DIRECT * lambert)[:, None]
+        point = (1 - u - v) a + u b + v c), rays [N x 6], depth [N] m."""
+        uv = surfaces.uv[prim]
+        uv = uv[:, :2] + uv[:, 2:4] * bary[:, :1] + uv[:, 4:] * bary[:, 1:]
+        footprint = depth * np.float32(1 / self.k[0, 0])  # metres one pixel covers, head-on
+        albedo = self.bank.sample(surfaces.material[prim], uv, footprint)
+        if not site:
+            return albedo * surfaces.lit[prim]
+        points = rays[:, :3] + rays[:, 3:] * depth[:, None]
+        albedo *= self._noise_at(points)
+        light = surfaces.lit[prim]
+        if self.shadows:
+            lit = np.flatnonzero(surfaces.sunny[prim])
+            shadow_rays = np.empty((len(lit), 6), np.float32)
+            shadow_rays[:, :3] = points[lit] + surfaces.normals[prim[lit]] * 0.02
+            shadow_rays[:, 3:] = SUN
+            blocked = lit[self.scene.test_occlusions(o3d.core.Tensor(shadow_rays)).numpy()]
+            light[blocked] = surfaces.shaded[prim[blocked]]
+        return albedo * light
 
     def _noise_at(self, points: np.ndarray) -> np.ndarray:
-        """Bilinear lookup of the site noise at [N x 3] points; walls use a skewed (x, y)
-        so their noise changes with height too."""
+        """[N x 1] bilinear lookup of the site noise at [N x 3] points; walls use a skewed
+        (x, y) so their noise changes with height too."""
         xy = points[:, :2] + points[:, 2:3] * np.array([0.5, 0.3], np.float32)
-        grid = (xy - self.noise_origin) / self.noise_cell_m
-        n = self.noise.shape[0]
-        grid = np.clip(grid, 0, n - 1.001)
-        base = np.floor(grid).astype(np.int64)
-        f = (grid - base).astype(np.float32)
-        x0, y0 = base[:, 0], base[:, 1]
-        v00, v01 = self.noise[y0, x0], self.noise[y0, x0 + 1]
-        v10, v11 = self.noise[y0 + 1, x0], self.noise[y0 + 1, x0 + 1]
-        top = v00 + (v01 - v00) * f[:, 0]
-        return top + (v10 + (v11 - v10) * f[:, 0] - top) * f[:, 1]
+        grid = (xy - self.noise_origin) * np.float32(1 / self.noise_cell_m)
+        n = len(grid)
+        folded = np.zeros((-(-n // 1024) * 1024, 2), np.float32)
+        folded[:n] = grid
+        values = cv2.remap(self.noise, folded.reshape(-1, 1024, 2), None, cv2.INTER_LINEAR,
+                           borderMode=cv2.BORDER_REFLECT)
+        return values.reshape(-1, 1)[:n]

@@ -17,6 +17,7 @@ import numpy as np
 import skimage.data
 
 TILE = 512  # px, every material tile is TILE x TILE
+REMAP_ROW = 1024  # samples per row of the maps handed to cv2.remap
 
 #: material name -> texel size in metres (so a 512 px tile covers 512 * texel m)
 TEXEL_M: dict[str, float] = {
@@ -109,65 +110,78 @@ def _build(name: str) -> np.ndarray:
 
 @dataclass(frozen=True)
 class MaterialBank:
-    """levels[l]: [M x S_l x S_l x 3] float32 linear albedo, S_l = TILE / 2^l;
-    texel_m: [M] float32 texel size of level 0 (m)."""
+    """All materials and their mip levels packed in one atlas for OpenCV's ``remap``.
 
-    levels: tuple[np.ndarray, ...]
+    atlas: [A x B x 3] uint16 linear albedo (x 65535); level l of material m is the
+    [S_l x S_l] block at origin[m, l] = (x, y) px, S_l = TILE / 2^l, followed by one
+    wrapped row and column so bilinear taps never leave the block.
+    texel_m: [M] float32 texel size of level 0 (m).
+    """
+
+    atlas: np.ndarray
+    origin: np.ndarray
     texel_m: np.ndarray
+    levels: int
 
     def sample(self, material: np.ndarray, uv_m: np.ndarray, footprint_m: np.ndarray) -> np.ndarray:
         """Trilinear lookup: material [N] int, uv_m [N x 2] m, footprint_m [N] m per pixel
         -> [N x 3] float32 albedo."""
+        if len(material) == 0:
+            return np.zeros((0, 3), np.float32)
         texel = self.texel_m[material]
         lod = np.log2(np.maximum(footprint_m / texel, 1e-6))
-        lod = np.clip(lod, 0.0, len(self.levels) - 1.001).astype(np.float32)
-        level0 = lod.astype(np.int32)
-        weight = (lod - level0)[:, None]
-        out = np.empty((len(material), 3), np.float32)
-        for level in np.unique(level0):
-            sel = np.flatnonzero(level0 == level)
-            u = uv_m[sel] / texel[sel, None]
-            fine = _bilinear(self.levels[level], material[sel], u / 2.0**level)
-            coarse = _bilinear(self.levels[level + 1], material[sel], u / 2.0 ** (level + 1))
-            out[sel] = fine + (coarse - fine) * weight[sel]
-        return out
+        lod = np.clip(lod, 0.0, self.levels - 1.001).astype(np.float32)
+        fine = lod.astype(np.int32)
+        weight = (lod - fine)[:, None]
+        texel_uv = uv_m / texel[:, None]
+        a = self._bilinear(material, texel_uv, fine)
+        b = self._bilinear(material, texel_uv, fine + 1)
+        return a + (b - a) * weight
 
-
-def _bilinear(level: np.ndarray, material: np.ndarray, texel_uv: np.ndarray) -> np.ndarray:
-    """Wrap-around bilinear sampling of [M x S x S x 3] at texel coordinates [N x 2]."""
-    size = level.shape[1]
-    flat = level.reshape(-1, 3)
-    xy = texel_uv - 0.5  # texel centres sit at half-integer coordinates
-    base = np.floor(xy)
-    frac = (xy - base).astype(np.float32)
-    x0 = base[:, 0].astype(np.int64) % size
-    y0 = base[:, 1].astype(np.int64) % size
-    x1, y1 = (x0 + 1) % size, (y0 + 1) % size
-    row0, row1 = (material * size + y0) * size, (material * size + y1) * size
-    fx, fy = frac[:, :1], frac[:, 1:]
-    top = flat[row0 + x0] * (1 - fx) + flat[row0 + x1] * fx
-    bottom = flat[row1 + x0] * (1 - fx) + flat[row1 + x1] * fx
-    return top * (1 - fy) + bottom * fy
+    def _bilinear(self, material, texel_uv, level) -> np.ndarray:
+        size = (TILE >> level).astype(np.float32)[:, None]
+        # texel centres sit at half-integer coordinates; wrap into [0, S)
+        xy = texel_uv / (2.0 ** level)[:, None].astype(np.float32) - 0.5
+        xy -= np.floor(xy / size) * size
+        xy += self.origin[material, level]
+        # remap wants maps narrower than SHRT_MAX: fold the N samples into rows of 1024
+        n = len(xy)
+        folded = np.zeros((-(-n // REMAP_ROW) * REMAP_ROW, 2), np.float32)
+        folded[:n] = xy
+        folded = folded.reshape(-1, REMAP_ROW, 2)
+        out = cv2.remap(self.atlas, folded, None, cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_REPLICATE)
+        return out.reshape(-1, 3)[:n].astype(np.float32) * (1 / 65535)
 
 
 @lru_cache(maxsize=4)
 def material_bank(site_contrast: float = 1.0) -> MaterialBank:
     """All materials, the site's ones with their contrast scaled by ``site_contrast``."""
-    tiles = []
+    levels = []
     for name in MATERIALS:
         tile = _build(name).astype(np.float32)
         if name in SITE_MATERIALS and site_contrast != 1.0:
             mean = tile.mean(axis=(0, 1), keepdims=True)
             tile = np.clip(mean + (tile - mean) * site_contrast, 0.0, 1.0)
-        tiles.append(tile)
-    levels = [np.stack(tiles)]
-    while levels[-1].shape[1] > 4:
-        size = levels[-1].shape[1] // 2
-        levels.append(np.stack(
-            [cv2.resize(t, (size, size), interpolation=cv2.INTER_AREA) for t in levels[-1]]
-        ))
+        pyramid = [tile]
+        while pyramid[-1].shape[0] > 4:
+            size = pyramid[-1].shape[0] // 2
+            pyramid.append(cv2.resize(pyramid[-1], (size, size), interpolation=cv2.INTER_AREA))
+        levels.append(pyramid)
+    n_levels = len(levels[0])
+    rows = sum(TILE // 2**lv + 1 for lv in range(n_levels))
+    atlas = np.zeros((rows * len(MATERIALS), TILE + 1, 3), np.uint16)
+    origin = np.zeros((len(MATERIALS), n_levels, 2), np.float32)
+    y = 0
+    for m, pyramid in enumerate(levels):
+        for lv, tile in enumerate(pyramid):
+            size = tile.shape[0]
+            wrapped = np.pad(tile, ((0, 1), (0, 1), (0, 0)), mode="wrap")
+            atlas[y:y + size + 1, : size + 1] = np.round(wrapped * 65535)
+            origin[m, lv] = (0, y)
+            y += size + 1
     texel = np.array([TEXEL_M[n] for n in MATERIALS], np.float32)
-    return MaterialBank(tuple(np.ascontiguousarray(lv) for lv in levels), texel)
+    return MaterialBank(atlas, origin, texel, n_levels)
 
 
 def noise_field(rng: np.random.Generator, size_m: float, cell_m: float = 0.25) -> np.ndarray:
