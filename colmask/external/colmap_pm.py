@@ -13,6 +13,7 @@ from typing import Any
 
 from colmask.depth_filters import mask_colmap_maps
 from colmask.errors import ColmaskError
+from colmask.files import write_text
 from colmask.interfaces import MVSBackend
 
 
@@ -57,6 +58,11 @@ class ColmapPatchMatchBackend(MVSBackend):
             if not hasattr(options, key):
                 raise ColmaskError(f"unknown COLMAP PatchMatch option {key!r}")
             setattr(options, key, value)
+        config = workspace / "stereo" / "patch-match.cfg"
+        if not config.is_file():  # image_undistorter writes it; other workspaces may lack it
+            rec = pycolmap.Reconstruction(str(workspace / "sparse"))
+            names = sorted(im.name for im in rec.images.values())
+            write_text(config, "".join(f"{n}\n__auto__, 20\n" for n in names))
         try:
             pycolmap.patch_match_stereo(workspace, workspace_format="COLMAP", options=options)
         except Exception as exc:  # pycolmap raises ValueError/RuntimeError from C++ checks
