@@ -117,17 +117,45 @@ def read_cloud(path: Path, max_points: int = 400_000) -> tuple[np.ndarray, np.nd
     return points, colors
 
 
+def occluder_focus(occluder_ply: Path, meta: dict) -> np.ndarray | None:
+    """[M x 3] occluder samples of the middle frame (``colmask synth``'s occluder.ply rows)."""
+    n = int(meta.get("occluder_ply", {}).get("points_per_frame", 0))
+    frames = int(meta.get("frames", 0))
+    if n <= 0 or frames <= 0 or not occluder_ply.is_file():
+        return None
+    points, _ = read_cloud(occluder_ply, max_points=10**9)
+    middle = points[frames // 2 * n:(frames // 2 + 1) * n]
+    return middle if len(middle) else None
+
+
+def local_view(
+    scene: np.ndarray, focus: np.ndarray, size: tuple[int, int], viewer: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """A view framing the scene (z up) around ``focus`` [M x 3], like the paper's Figures 5, 7.
+
+    The crop is a vertical cylinder about the focus centre, three times the focus's
+    horizontal extent or 5% of the scene's, whichever is larger; None when it is empty.
+    """
+    centre = np.median(focus, axis=0)
+    radius = max(3 * float(np.ptp(focus[:, :2], axis=0).max()),
+                 0.05 * float(np.ptp(scene[:, :2], axis=0).max()), 1e-6)
+    near = scene[np.linalg.norm(scene[:, :2] - centre[:2], axis=1) < radius]
+    return figures.overview_view(near, size, viewer) if len(near) >= 10 else None
+
+
 def cloud_sheet(
     clouds: dict[str, tuple[np.ndarray, np.ndarray | None]],
     view: tuple[np.ndarray, np.ndarray],
     size: tuple[int, int] = (480, 360),
     columns: int = 3,
+    point_px: int = 2,
 ) -> np.ndarray:
     """Every cloud (label -> (points, colours)) rendered from ``view`` = (K, cam_from_world)."""
     if not clouds:
         raise ValueError("cloud_sheet needs at least one cloud")
     K, cam_from_world = view
-    tiles = [figures.render_cloud(p, c, K, cam_from_world, size=size) for p, c in clouds.values()]
+    tiles = [figures.render_cloud(p, c, K, cam_from_world, size=size, point_px=point_px)
+             for p, c in clouds.values()]
     captions = [f"{label} | {len(p)} points" for label, (p, _) in clouds.items()]
     return figures.tile(tiles, columns=min(columns, len(tiles)), captions=captions)
 

@@ -100,6 +100,24 @@ def _viewer(reference: Path) -> np.ndarray | None:
     return np.mean(list(centres.values()), axis=0) if centres else None
 
 
+def _cloud_figures(report: Path, clouds: dict[str, Path], scene: Path | None, gt: Path | None,
+                   viewer: np.ndarray | None, figs: list) -> None:
+    """The overview of every aligned cloud and, with GT, a local view around the hook."""
+    loaded = {label: cf.read_cloud(path) for label, path in clouds.items()}
+    has_scene = scene is not None and scene.is_file()
+    base = cf.read_cloud(scene)[0] if has_scene else next(iter(loaded.values()))[0]
+    view = figures.overview_view(base, size=(480, 360), viewer=viewer)
+    _figure(report, "clouds.png", cf.cloud_sheet(loaded, view),
+            "Fused clouds, same viewpoint and crop", figs)
+    meta = ct.read_json(gt / "meta.json") if gt is not None else None
+    focus = cf.occluder_focus(gt / "occluder.ply", meta) if meta else None
+    local = cf.local_view(base, focus, (480, 360), viewer) if focus is not None else None
+    if local is not None:
+        _figure(report, "clouds_local.png", cf.cloud_sheet(loaded, local, point_px=3),
+                "Fused clouds around the middle frame's hook position, same viewpoint and "
+                "crop (where occluder floaters appear)", figs)
+
+
 def _figure(report: Path, name: str, rgb: np.ndarray | None, alt: str, figs: list) -> None:
     if rgb is not None:
         figures.save_png(report / FIGURES / name, rgb)
@@ -165,12 +183,8 @@ def build(
             tables["dense"] = _rows(clouds, lambda c: ct.dense_row(c, gt, tolerances), notes,
                                     "dense")
         if clouds:
-            loaded = {lb: cf.read_cloud(p) for lb, p in clouds.items()}
-            base = cf.read_cloud(scene)[0] if scene is not None and scene.is_file() else (
-                next(iter(loaded.values()))[0])
-            view = figures.overview_view(base, size=(480, 360), viewer=_viewer(ref_model))
-            _figure(report, "clouds.png", notes.guard("cloud figure", lambda: cf.cloud_sheet(
-                loaded, view)), "Fused clouds, same viewpoint and crop", figs["clouds"])
+            notes.guard("cloud figures", lambda: _cloud_figures(
+                report, clouds, scene, gt, _viewer(ref_model), figs["clouds"]))
     tables["runtime"] = _rows(works, ct.runtime_row, notes, "runtime")
     if tables["runtime"]:
         total, stages = cf.runtime_charts(tables["runtime"])

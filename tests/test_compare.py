@@ -409,6 +409,27 @@ def test_cloud_sheet_renders_every_cloud_from_one_view():
                                   np.all(dirty == 128, -1) & ~is_red)
 
 
+def test_local_view_frames_the_scene_around_the_focus(tmp_path):
+    import open3d as o3d
+
+    rng = np.random.default_rng(2)
+    scene = np.column_stack([rng.uniform(-50, 50, (20000, 2)), np.zeros(20000)])
+    hook = np.array([20.0, -10.0, 8.0]) + rng.normal(0, 0.3, (30, 3))
+    cloud = o3d.geometry.PointCloud()
+    cloud.points = o3d.utility.Vector3dVector(np.vstack([np.zeros((30, 3)), hook]))
+    o3d.io.write_point_cloud(str(tmp_path / "occluder.ply"), cloud)
+    focus = compare_figures.occluder_focus(
+        tmp_path / "occluder.ply", {"frames": 2, "occluder_ply": {"points_per_frame": 30}})
+    np.testing.assert_allclose(focus, hook)  # frame 1 of 2: rows 30..59
+    K, cam_from_world = compare_figures.local_view(scene, focus, (200, 150), None)
+    centre = cam_from_world @ np.array([20.0, -10.0, 0.0, 1.0])
+    u, v = (K @ centre)[:2] / centre[2]
+    assert abs(u - 100) < 20 and abs(v - 75) < 20
+    far = cam_from_world @ np.array([-40.0, 40.0, 0.0, 1.0])
+    u_far = (K @ far)[0] / far[2]
+    assert not 0 <= u_far < 200 or not 0 <= (K @ far)[1] / far[2] < 150  # cropped away
+
+
 def test_runtime_charts_have_a_bar_per_method_and_stage():
     rows = [{"method": "a", "frontend": 1.0, "sfm": 2.0, "depth": 3.0, "fusion": 1.0,
              "total": 7.0}, {"method": "b", "total": 3.0}]
