@@ -14,8 +14,7 @@ import pytest
 
 os.environ.setdefault("COLMASK_PROGRESS", "0")
 sys._called_from_test = True  # colmask.plugins skips entry points unless COLMASK_LOAD_PLUGINS
-for _var in ("HF_HUB_OFFLINE", "TRANSFORMERS_OFFLINE", "YOLO_OFFLINE"):
-    os.environ.setdefault(_var, "1")
+# HF_HUB_OFFLINE / YOLO_OFFLINE are deliberately not set here: the plugins must set them
 
 
 class NetworkBlocked(OSError):

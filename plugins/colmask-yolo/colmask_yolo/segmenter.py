@@ -1,0 +1,172 @@
+"""``yolo-box``: the paper's explicit detector baseline (section 4.5, Table A2).
+
+Every box that Ultralytics YOLO keeps after its confidence cut and NMS is
+filled as occluder. Table A2's inference settings are the defaults:
+confidence 0.10, NMS IoU 0.70, ``max_det`` 300, the original frame
+letterboxed to ``imgsz`` 1280. Weights come from a local ``.pt`` file (the
+paper fine-tuned YOLOv8s on 471 SAM2.1 pseudo-labelled frames; ``colmask
+export-yolo`` writes such a dataset from any colmask masks).
+
+Ultralytics probes the network and writes a settings file under the home
+folder at import; ``import_ultralytics`` sets ``YOLO_OFFLINE=1`` and a private
+temporary ``YOLO_CONFIG_DIR`` first, so neither happens.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+import tempfile
+from collections import Counter
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from colmask.errors import ColmaskError
+from colmask.images import ImageSequence
+from colmask.interfaces import Segmentation, Segmenter
+from colmask.postprocess import PRESETS as POSTPROCESS_PRESETS
+
+
+def import_ultralytics():
+    """``ultralytics.YOLO``, imported offline with settings in a private temporary folder."""
+    if "ultralytics" not in sys.modules:
+        os.environ.setdefault("YOLO_OFFLINE", "1")
+        os.environ.setdefault("YOLO_CONFIG_DIR", tempfile.mkdtemp(prefix="colmask-yolo-"))
+    try:
+        from ultralytics import YOLO
+    except ImportError as exc:
+        raise ImportError(
+            f"yolo-box needs Ultralytics ({exc}): pip install 'colmask[yolo]' "
+            "and pip install plugins/colmask-yolo"
+        ) from exc
+    return YOLO
+
+
+def fill_boxes(boxes_xyxy: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """[H x W] bool with every (x0, y0, x1, y1) px box filled, covering each touched pixel.
+
+    Box corners are continuous coordinates (pixel i spans [i, i + 1)), as
+    Ultralytics returns them; a box is clipped to the image.
+    """
+    height, width = shape
+    mask = np.zeros(shape, bool)
+    for x0, y0, x1, y1 in np.asarray(boxes_xyxy, np.float64).reshape(-1, 4):
+        c0, r0 = max(0, math.floor(x0)), max(0, math.floor(y0))
+        c1, r1 = min(width, math.ceil(x1)), min(height, math.ceil(y1))
+        if c1 > c0 and r1 > r0:
+            mask[r0:r1, c0:c1] = True
+    return mask
+
+
+class YoloBoxSegmenter(Segmenter):
+    """Ultralytics YOLO detections -> filled boxes -> occluder masks."""
+
+    name = "yolo-box"
+    description = "Ultralytics YOLO boxes filled as occluders (AGPL-3.0; local weights)"
+    postprocess = POSTPROCESS_PRESETS["yolo-box"]
+
+    def __init__(
+        self,
+        *,
+        checkpoint: str | Path | None = None,  # local YOLO .pt weights (required)
+        classes: str | int | list | None = None,  # names or ids, "hook,person"; None = all
+        conf: float = 0.10,  # confidence threshold (Table A2: lowered from 0.25)
+        iou: float = 0.70,  # NMS IoU (Table A2)
+        max_det: int = 300,  # detections kept per image (Table A2)
+        imgsz: int = 1280,  # letterbox size of inference (Table A2; trained at 640)
+        device: str | None = None,  # cpu / cuda / 0; default cuda when present
+    ) -> None:
+        if checkpoint is None:
+            raise ColmaskError(
+                "yolo-box needs local weights: --checkpoint PATH.pt (e.g. a YOLOv8s "
+                "fine-tuned on `colmask export-yolo` data; colmask never downloads weights)"
+            )
+        path = Path(checkpoint).expanduser()
+        # Ultralytics treats an unknown name as a hub model to download: check first
+        if not path.is_file():
+            raise ColmaskError(f"YOLO weights not found: {path}")
+        if path.suffix in (".yaml", ".yml"):
+            raise ColmaskError(f"{path} is a model definition, not weights (pass a .pt file)")
+        if not 0.0 <= conf <= 1.0 or not 0.0 <= iou <= 1.0:
+            raise ColmaskError(f"conf and iou must be in [0, 1], got {conf} and {iou}")
+        import torch
+
+        if device is None:
+            device = "cuda" if torch.cuda.is_available() else "cpu"
+        elif str(device).startswith("cuda") and not torch.cuda.is_available():
+            raise ColmaskError(f"device {device!r} requested but torch sees no CUDA device")
+        YOLO = import_ultralytics()
+        try:
+            self.model = YOLO(str(path), task="detect")
+        except Exception as exc:
+            raise ColmaskError(f"cannot load YOLO weights {path}: {exc}") from exc
+        self.checkpoint, self.device = path, str(device)
+        # Ultralytics names GPUs by index ("0"), not "cuda"
+        self._device = str(device).removeprefix("cuda:").replace("cuda", "0")
+        self.settings = {"conf": conf, "iou": iou, "max_det": max_det, "imgsz": imgsz}
+        self.class_ids = self._class_ids(classes)
+        self._counts: Counter[str] = Counter()
+
+    def _class_ids(self, classes) -> list[int] | None:
+        if classes is None or classes == "":
+            return None
+        names: dict[int, str] = dict(self.model.names)
+        by_name = {v.lower(): k for k, v in names.items()}
+        items = classes.split(",") if isinstance(classes, str) else (
+            list(classes) if isinstance(classes, (list, tuple)) else [classes]
+        )
+        ids = []
+        for item in items:
+            key = str(item).strip()
+            if key.lower() in by_name:
+                ids.append(by_name[key.lower()])
+            elif key.isdigit() and int(key) in names:
+                ids.append(int(key))
+            else:
+                shown = ", ".join(f"{k}={v}" for k, v in list(names.items())[:20])
+                raise ColmaskError(f"class {key!r} is not in {self.checkpoint}: {shown}")
+        return sorted(set(ids))
+
+    def detect(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Boxes [B x 4] float32 (x0, y0, x1, y1) px, confidences [B], class ids [B]."""
+        bgr = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)  # Ultralytics reads arrays as OpenCV BGR
+        (result,) = self.model.predict(
+            bgr, classes=self.class_ids, device=self._device, verbose=False, **self.settings
+        )
+        boxes = result.boxes
+        return (
+            boxes.xyxy.cpu().numpy().astype(np.float32).reshape(-1, 4),
+            boxes.conf.cpu().numpy().astype(np.float32).reshape(-1),
+            boxes.cls.cpu().numpy().astype(np.int64).reshape(-1),
+        )
+
+    def segment(self, sequence: ImageSequence) -> Iterator[Segmentation]:
+        for index in range(len(sequence)):
+            image = sequence.read(index)
+            boxes, scores, classes = self.detect(image)
+            self._counts["images"] += 1
+            self._counts["boxes"] += len(boxes)
+            self._counts["images_without_boxes"] += not len(boxes)
+            info = {
+                "boxes": boxes.round(1).tolist(),
+                "box_scores": scores.round(4).tolist(),
+                "box_classes": classes.tolist(),
+            }
+            yield Segmentation(index, fill_boxes(boxes, image.shape[:2]), info=info)
+
+    def report(self) -> dict[str, Any]:
+        names = dict(self.model.names)
+        return {
+            "yolo": {
+                "checkpoint": str(self.checkpoint),
+                "device": self.device,
+                "classes": None if self.class_ids is None else [names[i] for i in self.class_ids],
+                **self.settings,
+                **self._counts,
+            }
+        }
