@@ -37,6 +37,7 @@ class SynthOptions:
     containers: int = 6  # site containers
     stacks: int = 8  # material stacks (pallets, rebar bundles)
     roads: int = 2  # site roads with lane paint
+    debris_per_100m2: float = 2.0  # boards, sheets, pipes and crates lying around
     max_floors: int = 3  # storeys of the tallest building (3.5 m each)
     ground_contrast: float = 1.0  # texture contrast of ground and structures (1 = as shipped)
     shadows: bool = True  # static scene shadows (occluders cast none, so GT stays clean)

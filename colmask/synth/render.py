@@ -15,13 +15,15 @@ import numpy as np
 import open3d as o3d
 
 from colmask.synth.mesh import Mesh
-from colmask.synth.textures import MaterialBank
+from colmask.synth.textures import MaterialBank, material_id
 
 INVALID = o3d.t.geometry.RaycastingScene.INVALID_ID
 #: direction toward the sun (azimuth 135 deg, elevation 50 deg); sky light is the ambient term
 SUN = np.float32([np.cos(np.radians(50)) * np.cos(np.radians(135)),
                 np.cos(np.radians(50)) * np.sin(np.radians(135)), np.sin(np.radians(50))])
 AMBIENT, DIRECT = 0.35, 0.75
+GROUND, GRAVEL = material_id("ground"), material_id("gravel")
+GRAVEL_UV_ROTATION = np.float32([[np.cos(1.1), np.sin(1.1)], [-np.sin(1.1), np.cos(1.1)]])
 
 
 @dataclass(frozen=True)
@@ -64,8 +66,8 @@ class _Surfaces:
 
 class Renderer:
     """Renders a fixed site from any pose; ``k``: [3 x 3] intrinsics, images ``width`` x
-    ``height`` px; ``noise``: [N x N] albedo variation over the site, ``noise_cell_m`` per cell,
-    anchored at ``noise_origin`` (x, y) m."""
+    ``height`` px; ``noise``: [N x N x 2] fields over the site (textures.noise_field),
+    ``noise_cell_m`` per cell, anchored at ``noise_origin`` (x, y) m."""
 
     def __init__(self, site: Mesh, bank: MaterialBank, k: np.ndarray, width: int, height: int,
                  noise: np.ndarray, noise_origin, noise_cell_m: float, shadows: bool = True):
@@ -129,7 +131,16 @@ class Renderer:
         if not site:
             return albedo * surfaces.lit[prim]
         points = rays[:, :3] + rays[:, 3:] * depth[:, None]
-        albedo *= self._noise_at(points)
+        fields = self._noise_at(points)
+        ground = np.flatnonzero(surfaces.material[prim] == GROUND)
+        if len(ground):
+            # bare ground: dirt blended with gravel, whose texture runs at another angle
+            # and offset so the two repeat patterns never line up
+            gravel = self.bank.sample(np.full(len(ground), GRAVEL, np.int32),
+                                      uv[ground] @ GRAVEL_UV_ROTATION + 17.0, footprint[ground])
+            weight = fields[ground, 1:]
+            albedo[ground] += (gravel - albedo[ground]) * weight
+        albedo *= fields[:, :1]
         light = surfaces.lit[prim]
         if self.shadows:
             lit = np.flatnonzero(surfaces.sunny[prim])
@@ -141,8 +152,8 @@ class Renderer:
         return albedo * light
 
     def _noise_at(self, points: np.ndarray) -> np.ndarray:
-        """[N x 1] bilinear lookup of the site noise at [N x 3] points; walls use a skewed
-        (x, y) so their noise changes with height too."""
+        """[N x 2] bilinear lookup of the site fields (albedo noise, ground blend) at
+        [N x 3] points; walls use a skewed (x, y) so their noise changes with height too."""
         xy = points[:, :2] + points[:, 2:3] * np.array([0.5, 0.3], np.float32)
         grid = (xy - self.noise_origin) * np.float32(1 / self.noise_cell_m)
         n = len(grid)
@@ -150,4 +161,4 @@ class Renderer:
         folded[:n] = grid
         values = cv2.remap(self.noise, folded.reshape(-1, 1024, 2), None, cv2.INTER_LINEAR,
                            borderMode=cv2.BORDER_REFLECT)
-        return values.reshape(-1, 1)[:n]
+        return values.reshape(-1, 2)[:n]

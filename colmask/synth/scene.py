@@ -59,16 +59,26 @@ class _Placer:
         return None
 
 
-def _ground(rng, extent, tile_m) -> list[Mesh]:
-    names = ["dirt", "dirt", "dirt", "gravel", "gravel", "concrete", "grass"]
+def _ground(rng, extent, tile_m, patches: int) -> list[Mesh]:
+    """Bare ground (dirt blended with gravel by the renderer, one continuous texture frame),
+    then rectangular laydown areas, concrete pads and grass strips lying on it."""
     xmin, ymin, xmax, ymax = extent
     tiles = []
     for x in np.arange(xmin, xmax, tile_m):
         for y in np.arange(ymin, ymax, tile_m):
             x1, y1 = x + tile_m, y + tile_m
-            corners = [(x, y, 0), (x1, y, 0), (x1, y1, 0), (x, y1, 0)]
-            tiles.append(quad(corners, mat(names[rng.integers(len(names))]), _tint(rng),
-                              uv_offset=rng.uniform(0, 40, 2), uv_angle=rng.uniform(0, 2 * np.pi)))
+            tiles.append(quad([(x, y, 0), (x1, y, 0), (x1, y1, 0), (x, y1, 0)], mat("ground"),
+                              uv_offset=(x - xmin, y - ymin)))
+    names = ["gravel", "concrete", "grass", "dirt"]
+    for index in range(patches):
+        w, d = rng.uniform(6.0, 24.0, 2)
+        centre = rng.uniform((xmin, ymin), (xmax, ymax))
+        rotation = _yaw(rng.uniform(0, np.pi))[:2, :2]
+        local = np.array([[-w, -d], [w, -d], [w, d], [-w, d]]) / 2
+        z = 0.008 + 0.0005 * (index % 8)  # overlapping patches must not z-fight
+        corners = np.concatenate([centre + local @ rotation.T, np.full((4, 1), z)], axis=1)
+        tiles.append(quad(corners, mat(names[index % len(names)]), _tint(rng, 0.05),
+                          uv_offset=rng.uniform(0, 40, 2), uv_angle=rng.uniform(0, 2 * np.pi)))
     return tiles
 
 
@@ -194,6 +204,24 @@ def _stacks(rng, placer, count) -> list[Mesh]:
     return parts
 
 
+def _debris(rng, placer, count) -> list[Mesh]:
+    """Boards, sheets, pipes and crates scattered over the ground: small corners and edges
+    at every scale, as on any real site."""
+    kinds = [("wood", (0.2, 2.4), (0.1, 0.3), 0.05), ("concrete", (0.5, 2.0), (0.5, 2.0), 0.15),
+             ("steel", (1.0, 4.0), (0.1, 0.2), 0.1), ("corrugated", (1.0, 2.5), (0.8, 1.2), 0.03),
+             ("label", (0.6, 1.2), (0.6, 1.2), 0.6), ("paint", (0.3, 0.6), (0.3, 0.6), 0.7)]
+    parts = []
+    for _ in range(count):
+        name, length, width, height = kinds[rng.integers(len(kinds))]
+        size = (rng.uniform(*length), rng.uniform(*width), height * rng.uniform(0.7, 1.3))
+        xy = placer.place(float(np.hypot(size[0], size[1])) / 2, tries=5)
+        if xy is None:
+            continue
+        parts.append(box((*xy, size[2] / 2), size, mat(name), _tint(rng, 0.15),
+                         _yaw(rng.uniform(0, np.pi)), uv_offset=rng.uniform(0, 40, 2)))
+    return parts
+
+
 def build_site(options: SynthOptions, rng: np.random.Generator, footprint: np.ndarray) -> Site:
     """The site around ``footprint`` (xmin, ymin, xmax, ymax) m, the ground the camera sees."""
     margin, tile = options.site_margin_m, options.tile_m
@@ -201,7 +229,8 @@ def build_site(options: SynthOptions, rng: np.random.Generator, footprint: np.nd
     hi = np.ceil((footprint[2:] + margin) / tile) * tile
     extent = (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))
 
-    on_site = _ground(rng, extent, tile)
+    area = (extent[2] - extent[0]) * (extent[3] - extent[1])
+    on_site = _ground(rng, extent, tile, patches=int(area / 400))
     roads, keep_out = _roads(rng, extent, options.roads)
     on_site += roads
     # the tower crane's own foundation keeps the slewing axis clear
@@ -213,6 +242,7 @@ def build_site(options: SynthOptions, rng: np.random.Generator, footprint: np.nd
             on_site += _building(rng, xy, size, int(rng.integers(1, options.max_floors + 1)))
     on_site += _containers(rng, placer, options.containers)
     on_site += _stacks(rng, placer, options.stacks)
+    on_site += _debris(rng, placer, int(options.debris_per_100m2 * area / 100))
     site = concat(on_site)
     far = concat(_surroundings(extent))
     mesh = concat([site, far])

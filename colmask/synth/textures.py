@@ -21,13 +21,14 @@ REMAP_ROW = 1024  # samples per row of the maps handed to cv2.remap
 
 #: material name -> texel size in metres (so a 512 px tile covers 512 * texel m)
 TEXEL_M: dict[str, float] = {
-    "dirt": 0.02, "gravel": 0.008, "grass": 0.012, "concrete": 0.03, "asphalt": 0.01,
-    "paint": 0.01, "brick": 0.006, "corrugated": 0.01, "wood": 0.004, "hazard": 0.004,
+    "ground": 0.02, "dirt": 0.02, "gravel": 0.008, "grass": 0.012, "concrete": 0.03,
+    "asphalt": 0.01, "paint": 0.01, "brick": 0.006, "corrugated": 0.01, "wood": 0.004,
+    "hazard": 0.004,
     "steel": 0.003, "label": 0.003, "rebar": 0.004,
 }
 MATERIALS = tuple(TEXEL_M)
 #: materials of the static site, whose contrast ``ground_contrast`` scales
-SITE_MATERIALS = ("dirt", "gravel", "grass", "concrete", "asphalt", "brick", "corrugated",
+SITE_MATERIALS = ("ground", "dirt", "gravel", "grass", "concrete", "asphalt", "brick", "corrugated",
                   "wood", "rebar", "paint")
 
 
@@ -61,7 +62,7 @@ def _tint(gray: np.ndarray, rgb) -> np.ndarray:
 
 def _build(name: str) -> np.ndarray:
     gravel = _gray(skimage.data.gravel())
-    if name == "dirt":
+    if name in ("dirt", "ground"):
         return _tint(_normalised(gravel, 0.45, 0.12), (1.0, 0.78, 0.58))
     if name == "gravel":
         return _tint(_normalised(_gray(skimage.data.gravel()).T, 0.5, 0.15), (0.95, 0.93, 0.9))
@@ -184,14 +185,24 @@ def material_bank(site_contrast: float = 1.0) -> MaterialBank:
     return MaterialBank(atlas, origin, texel, n_levels)
 
 
+def _octave(rng, n: int, sigma_px: float) -> np.ndarray:
+    octave = cv2.GaussianBlur(rng.standard_normal((n, n)).astype(np.float32), (0, 0), sigma_px,
+                              borderType=cv2.BORDER_REFLECT)
+    return octave / max(float(octave.std()), 1e-6)
+
+
 def noise_field(rng: np.random.Generator, size_m: float, cell_m: float = 0.25) -> np.ndarray:
-    """[N x N] float32 multiplicative albedo variation around 1 over a ``size_m`` square:
-    three octaves of smoothed noise (stains, tyre tracks, wet patches) that make tiled
-    textures non-repeating."""
+    """[N x N x 2] float32 fields over a ``size_m`` square, ``cell_m`` per cell.
+
+    Channel 0: multiplicative albedo variation around 1, three octaves of smoothed noise
+    (stains, tyre tracks, wet patches) that make tiled textures non-repeating.
+    Channel 1: the weight in [0, 1] of gravel over dirt on the bare ground, so the two
+    blend in irregular patches instead of tile-shaped ones.
+    """
     n = int(np.ceil(size_m / cell_m))
-    field = np.zeros((n, n), np.float32)
-    for sigma_m, amplitude in ((12.0, 0.18), (3.0, 0.1), (0.75, 0.05)):
-        octave = cv2.GaussianBlur(rng.standard_normal((n, n)).astype(np.float32), (0, 0),
-                                  sigma_m / cell_m, borderType=cv2.BORDER_REFLECT)
-        field += amplitude * octave / max(float(octave.std()), 1e-6)
-    return np.clip(1.0 + field, 0.4, 1.6)
+    albedo = np.zeros((n, n), np.float32)
+    for sigma_m, amplitude in ((12.0, 0.18), (3.0, 0.1), (0.75, 0.06), (0.3, 0.04)):
+        albedo += amplitude * _octave(rng, n, sigma_m / cell_m)
+    blend = _octave(rng, n, 10.0 / cell_m) + 0.3 * _octave(rng, n, 2.0 / cell_m)
+    blend = np.clip(0.5 + 0.8 * blend, 0.0, 1.0)
+    return np.stack([np.clip(1.0 + albedo, 0.4, 1.6), blend], axis=-1)
