@@ -60,7 +60,8 @@ def _segmenter(name: str, gt: Path | None, extra: dict[str, dict[str, Any]]) -> 
             raise ColmaskError("segmenter 'gt' needs --gt DIR (a folder with masks/)")
         if not (gt / "masks").is_dir():
             raise ColmaskError(f"ground-truth masks not found: {gt / 'masks'}")
-        return {"segmenter": "folder", "segmenter_options": {"masks_from": str(gt / "masks")}}
+        return {"segmenter": "folder",
+                "segmenter_options": {"masks_from": str((gt / "masks").resolve())}}
     plugins.get("segmenter", name)  # raises naming the installed ones and the extra to install
     return {"segmenter": name, "segmenter_options": dict(extra.get(name, {})) or None}
 

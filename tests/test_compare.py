@@ -116,7 +116,7 @@ def test_plan_one_method_per_segmenter_with_shared_settings(gt):
     assert [m.label for m in methods] == ["none", "gt"]
     none, truth = (m.options for m in methods)
     assert truth.segmenter == "folder"
-    assert truth.segmenter_options == {"masks_from": str(gt / "masks")}
+    assert truth.segmenter_options == {"masks_from": str((gt / "masks").resolve())}
     # only the mask generator differs
     assert replace(truth, segmenter="none", segmenter_options=None) == none
 
