@@ -467,3 +467,27 @@ def test_report_has_every_table_and_embeds_every_figure(tmp_path, images, gt):
     html = (report / "report.html").read_text()
     assert html.count('<img src="data:image/png;base64,') == len(out["figures"])
     assert 'src="figures/' not in html  # nothing left to load from beside the page
+
+
+# ---------------------------------------------------------------- command line
+
+
+def test_cli_unknown_segmenter_exits_2_with_one_line(tmp_path, images, capsys):
+    from colmask.cli import main
+
+    code = main(["compare", str(images), "-o", str(tmp_path / "r"), "--segmenters",
+                 "none,text-prompt"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1
+    installed = err[0].split("installed: ")[1]
+    assert "folder" in installed and "none" in installed and "colmask[text]" in err[0]
+    assert not (tmp_path / "r").exists()  # refused before anything was written
+
+
+def test_cli_segmenter_options_need_a_segmenter_prefix():
+    from colmask.cli.compare import parse_segmenter_options
+
+    assert parse_segmenter_options(["geometry:grid=false", "geometry:preset=fast"]) == {
+        "geometry": {"grid": False, "preset": "fast"}}
+    with pytest.raises(ColmaskError, match="SEGMENTER:KEY=VALUE"):
+        parse_segmenter_options(["grid=false"])
