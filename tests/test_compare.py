@@ -469,6 +469,44 @@ def test_report_has_every_table_and_embeds_every_figure(tmp_path, images, gt):
     assert 'src="figures/' not in html  # nothing left to load from beside the page
 
 
+def _write_ply(path: Path, points: np.ndarray) -> Path:
+    import open3d as o3d
+
+    cloud = o3d.geometry.PointCloud()
+    cloud.points = o3d.utility.Vector3dVector(points)
+    cloud.colors = o3d.utility.Vector3dVector(np.full((len(points), 3), 0.5))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    o3d.io.write_point_cloud(str(path), cloud)
+    return path
+
+
+def test_clouds_from_different_sfm_frames_meet_in_the_gt_frame(tmp_path, images, gt):
+    import open3d as o3d
+
+    rng = np.random.default_rng(3)
+    scene = np.column_stack([rng.uniform(-1, 2, (500, 2)), np.zeros(500)])
+    _write_ply(gt / "scene.ply", scene)
+    s, t = 3.0, np.array([10.0, -4.0, 2.0])  # each SfM run has its own gauge
+    report, statuses = tmp_path / "report", []
+    for label, scale, shift in (("a", 1.0, np.zeros(3)), ("b", s, t)):
+        work = _method_folder(report / "methods" / label, RunOptions(), occluder=_gt_occluder(),
+                              centres=CENTRES * scale + shift)
+        _write_ply(work / "cloud.ply", scene * scale + shift)
+        statuses.append({"label": label, "slug": label, "work": f"methods/{label}",
+                         "status": "ok", "reason": None,
+                         "options": compare._as_json(RunOptions())})
+    out = compare_report.build(images, report, statuses, gt=gt, ablation=None, tolerances=None)
+    for label in ("a", "b"):
+        aligned = np.asarray(o3d.io.read_point_cloud(str(report / "aligned" / f"{label}.ply"))
+                             .points)
+        np.testing.assert_allclose(aligned, scene, atol=1e-6)
+    assert "figures/clouds.png" in out["figures"]
+    assert "ground truth frame" in out["alignment"]
+    sheet = cv2.imread(str(report / "figures" / "clouds.png"))
+    half = sheet.shape[1] // 2
+    np.testing.assert_array_equal(sheet[22:, :half], sheet[22:, half:])  # the same picture
+
+
 # ---------------------------------------------------------------- command line
 
 
