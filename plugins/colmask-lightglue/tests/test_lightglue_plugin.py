@@ -12,6 +12,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 KF = pytest.importorskip("kornia.feature")
+pytest.importorskip("colmask_lightglue", reason="plugins/colmask-lightglue is not installed")
 
 from colmask_lightglue.matcher import LightGlueMatcher, shipped_weights_dir  # noqa: E402
 

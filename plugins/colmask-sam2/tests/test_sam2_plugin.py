@@ -16,6 +16,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 pytest.importorskip("sam2")
+pytest.importorskip("colmask_sam2", reason="plugins/colmask-sam2 is not installed")
 
 from colmask_sam2 import model as sam2_model  # noqa: E402
 from colmask_sam2.geometry import GeometrySam2Segmenter  # noqa: E402

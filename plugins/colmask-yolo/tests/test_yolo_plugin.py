@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 pytest.importorskip("ultralytics")
+pytest.importorskip("colmask_yolo", reason="plugins/colmask-yolo is not installed")
 
 from colmask_yolo.segmenter import YoloBoxSegmenter, fill_boxes, import_ultralytics  # noqa: E402
 
