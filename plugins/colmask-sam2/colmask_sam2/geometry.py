@@ -10,6 +10,7 @@ screening and the border are the caller's (``colmask.masks.generate``).
 from __future__ import annotations
 
 import dataclasses
+import json
 from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
@@ -51,7 +52,7 @@ class GeometrySam2Segmenter(Segmenter):
         config: str = sam2_model.DEFAULT_CONFIG,  # t, s, b+ or l (paper: l, Table A1)
         device: str | None = None,  # cpu / cuda; default cuda when present
         matcher: str = "sift",  # the prompts' matcher (colmask plugins list: sift, lightglue)
-        matcher_options: dict[str, Any] | None = None,  # keyword options of that matcher
+        matcher_options: dict[str, Any] | str | None = None,  # its options (a dict or JSON)
         preset: str = "paper",  # colmask.prompts.PRESETS name (paper = Table A1)
         prompt_mode: str = "joint",  # joint: all points -> one mask (paper); per-point: union
         **prompt_overrides: Any,  # PromptOptions fields, e.g. grid=False (the no-grid ablation)
@@ -62,6 +63,13 @@ class GeometrySam2Segmenter(Segmenter):
         self.checkpoint = checkpoint
         self.device = sam2_model.resolve_device(device)
         self.prompt_mode = prompt_mode
+        if isinstance(matcher_options, str):  # from the CLI: --option matcher_options='{...}'
+            try:
+                matcher_options = json.loads(matcher_options)
+            except json.JSONDecodeError as exc:
+                raise ColmaskError(f"matcher_options is not a JSON object: {exc}") from exc
+        if not isinstance(matcher_options, dict | None):
+            raise ColmaskError("matcher_options must be a JSON object of matcher options")
         self.matcher_name, self.matcher_options = matcher, dict(matcher_options or {})
         self.preset, self.prompt_overrides = preset, prompt_overrides
         # the checkpoint is checked now, so a bad path fails before any matching

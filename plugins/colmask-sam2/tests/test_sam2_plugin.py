@@ -187,6 +187,12 @@ def test_unknown_prompt_option_lists_the_valid_ones(tiny_checkpoint):
         GeometrySam2Segmenter(checkpoint=tiny_checkpoint, config="t", cell_sise=16)
     segmenter = GeometrySam2Segmenter(checkpoint=tiny_checkpoint, config="t", grid=False)
     assert segmenter.prompt_options().grid is False
+    from_cli = GeometrySam2Segmenter(
+        checkpoint=tiny_checkpoint, config="t", matcher_options='{"max_size": 512}'
+    )
+    assert from_cli.matcher_options == {"max_size": 512}
+    with pytest.raises(ColmaskError, match="matcher_options"):
+        GeometrySam2Segmenter(checkpoint=tiny_checkpoint, config="t", matcher_options="{")
 
 
 def _write_prompts(path, obj):
