@@ -198,3 +198,30 @@ def test_cli(tmp_path):
     assert again.returncode == 2 and "--overwrite" in again.stderr
     bad = subprocess.run(run[:-4] + ["--size", "64by48"], capture_output=True, text=True)
     assert bad.returncode == 2 and "WIDTHxHEIGHT" in bad.stderr
+
+
+def test_crane_hard_has_weak_boundaries(tmp_path):
+    """Across a weak boundary the ground jumps while the hook stays put (paper Table 4)."""
+    seq = generate(tmp_path / "hard", preset="crane-hard", frames=16, size=(192, 108))
+    meta = _meta(seq)
+    assert len(meta["weak_boundaries"]) == 2
+    rec = pycolmap.Reconstruction(seq / "gt" / "sparse")
+    border = ~read_mask(seq / "gt" / "camera_mask.png")
+
+    def occluder(i):
+        return ~read_mask(seq / "gt" / "masks" / f"{frame_name(i)}.png") & ~border
+
+    def shared_points(i):
+        a, b = rec.images[i + 1], rec.images[i + 2]  # frames i and i + 1
+        return len({p.point3D_id for p in a.points2D if p.has_point3D()}
+                   & {p.point3D_id for p in b.points2D if p.has_point3D()})
+
+    for lo, hi in meta["weak_boundaries"]:
+        a, b = occluder(lo), occluder(hi)
+        assert (a & b).sum() / (a | b).sum() > 0.8  # the hook looks the same
+        normal = shared_points(lo - 1 if lo > 0 else hi)
+        assert shared_points(lo) < 0.85 * normal  # the ground overlaps less than usual
+    slew = [r["slew_deg"] for r in meta["images"]]
+    steps = np.diff(slew)
+    lo = meta["weak_boundaries"][0][0]
+    assert steps[lo] > 4 * np.median(steps)

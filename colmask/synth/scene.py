@@ -47,14 +47,17 @@ class _Placer:
     """Rejection sampling of object footprints (circles) that must not overlap."""
 
     def __init__(self, rng, extent, keep_out):
-        self.rng, self.extent, self.taken = rng, extent, list(keep_out)
+        self.rng, self.extent = rng, extent
+        self.centres = np.array([c for c, _ in keep_out], np.float64).reshape(-1, 2)
+        self.radii = np.array([r for _, r in keep_out], np.float64)
 
     def place(self, radius: float, tries: int = 200):
         xmin, ymin, xmax, ymax = self.extent
         for _ in range(tries):
             xy = self.rng.uniform((xmin + radius, ymin + radius), (xmax - radius, ymax - radius))
-            if all(np.hypot(*(xy - c)) > radius + r for c, r in self.taken):
-                self.taken.append((xy, radius))
+            if (np.hypot(*(self.centres - xy).T) > radius + self.radii).all():
+                self.centres = np.vstack([self.centres, xy])
+                self.radii = np.append(self.radii, radius)
                 return xy
         return None
 
