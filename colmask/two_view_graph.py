@@ -10,7 +10,9 @@ inlier ratios weighted by their match counts.
 A *boundary* k sits between frames k and k+1 in temporal (name) order; its
 cross-boundary edges are the verified pairs (i, j) with i <= k < j. A
 sequence that the mapper splits in two usually splits at the boundary with the
-fewest and least consistent cross edges (Scene C's frames 192-193).
+fewest and least consistent cross edges (Scene C's frames 192-193); the
+weakest boundary is the one of least support, the share of the matcher's
+candidate pairs across it that verified times their weighted inlier ratio.
 """
 
 from __future__ import annotations
@@ -62,8 +64,11 @@ def diagnose(database: str | Path, *, min_inliers: int = MIN_INLIERS) -> dict:
     ``largest_component``, ``verified_edges``, ``weighted_inlier_ratio`` and
     ``boundaries``: one entry per consecutive-frame boundary with ``after``
     (frame k's name), ``index`` (k, 0-based), ``verified_edges`` and
-    ``weighted_inlier_ratio`` of the edges crossing it; ``weakest_boundary``
-    is the entry with the fewest cross edges (ties: lower ratio).
+    ``weighted_inlier_ratio`` of the edges crossing it, ``matched_pairs`` (the
+    matcher's candidate pairs crossing it) and ``support`` = verified_edges /
+    matched_pairs * weighted_inlier_ratio. ``weakest_boundary`` is the entry of
+    least support: raw edge counts always dip at the ends of a sequence, where
+    fewer pairs can cross, so they alone would point at the first frame.
     """
     database = Path(database)
     if not database.is_file():
@@ -100,17 +105,26 @@ def diagnose(database: str | Path, *, min_inliers: int = MIN_INLIERS) -> dict:
         for arr, v in ((cross_edges, 1), (cross_inl, inl), (cross_matches, m)):
             arr[a] += v
             arr[b] -= v
-    cross_edges, cross_inl, cross_matches = (np.cumsum(a)[: max(n - 1, 0)] for a in
-                                             (cross_edges, cross_inl, cross_matches))
-    boundaries = [
-        {"index": k, "after": names[order[k]], "verified_edges": int(cross_edges[k]),
-         "weighted_inlier_ratio": _ratio(int(cross_inl[k]), int(cross_matches[k]))}
-        for k in range(max(n - 1, 0))
-    ]
-    weakest = min(
-        boundaries, key=lambda b: (b["verified_edges"], b["weighted_inlier_ratio"] or 0.0),
-        default=None,
+    cross_pairs = np.zeros(n + 1, np.int64)
+    for pair_id in set(raw) | {g[0] for g in geometries}:
+        id1, id2 = pair_id_to_images(pair_id)
+        if id1 in position and id2 in position:
+            a, b = sorted((position[id1], position[id2]))
+            cross_pairs[a] += 1
+            cross_pairs[b] -= 1
+    cross_edges, cross_inl, cross_matches, cross_pairs = (
+        np.cumsum(a)[: max(n - 1, 0)] for a in (cross_edges, cross_inl, cross_matches, cross_pairs)
     )
+    boundaries = []
+    for k in range(max(n - 1, 0)):
+        ratio = _ratio(int(cross_inl[k]), int(cross_matches[k]))
+        pairs = int(cross_pairs[k])
+        support = (ratio or 0.0) * int(cross_edges[k]) / pairs if pairs else 0.0
+        boundaries.append({
+            "index": k, "after": names[order[k]], "verified_edges": int(cross_edges[k]),
+            "weighted_inlier_ratio": ratio, "matched_pairs": pairs, "support": round(support, 6),
+        })
+    weakest = min(boundaries, key=lambda b: (b["support"], b["verified_edges"]), default=None)
     return {
         "images": len(graph_nodes),
         "database_images": n,

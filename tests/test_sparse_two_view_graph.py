@@ -70,7 +70,25 @@ def test_cross_boundary_edges_and_weakest_boundary(two_halves):
     # boundary 0 (frame1 | frame2): (0, 1) and (0, 2)
     assert by_index[0]["verified_edges"] == 2
     assert by_index[0]["weighted_inlier_ratio"] == pytest.approx(130 / 150, abs=1e-6)
+    # candidate pairs across boundary 2: (1, 4), (2, 3) and (0, 5); one of them verified
+    assert by_index[2]["matched_pairs"] == 3
+    assert by_index[2]["support"] == pytest.approx(0.2 / 3, abs=1e-6)
     assert d["weakest_boundary"]["index"] == 2
+
+
+def test_weakest_boundary_is_not_the_end_of_the_sequence(tmp_path):
+    """A chain with overlap 2 has fewer cross edges at its ends than in the middle;
+    the weak link is the middle boundary whose pairs barely verify."""
+    names = [f"f{k:02d}.jpg" for k in range(10)]
+    edges = {}
+    for i in range(10):
+        for j in (i + 1, i + 2):
+            if j < 10:
+                weak = i <= 4 < j
+                edges[(i, j)] = (100, 20 if weak and j == i + 2 else 60 if weak else 90, 2)
+    d = diagnose(graph_database(tmp_path / "g.db", names, edges))
+    assert d["boundaries"][0]["verified_edges"] < d["boundaries"][4]["verified_edges"]
+    assert d["weakest_boundary"]["index"] == 4
 
 
 def test_without_the_bridge_the_graph_splits(tmp_path):
