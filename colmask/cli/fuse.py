@@ -1,0 +1,56 @@
+"""``colmask fuse DENSE -o CLOUD.ply [--masks DIR]``: mask-consistent depth-map fusion."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from colmask.cli.common import add_output, add_preset
+
+
+def add_parser(subparsers) -> None:
+    from colmask.dense.fusion import PRESETS
+
+    parser = subparsers.add_parser(
+        "fuse",
+        help="fuse depth maps into a point cloud (mask-consistent)",
+        description="Fuse DENSE/stereo depth and normal maps into a PLY (xyz, normal, rgb). A "
+        "source view supports a point only through a mask-valid pixel and when reprojection, "
+        "relative depth and normal angle agree; APD-MVS's dynamic-consistency test on top. "
+        "Writes fuse_report.json beside the PLY.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    parser.add_argument("dense", type=Path, help="workspace with stereo/depth_maps, normal_maps")
+    add_output(parser, help="output PLY")
+    parser.add_argument(
+        "--masks", type=Path, help="validity masks in the undistorted frame, COLMAP naming"
+    )
+    add_preset(parser, PRESETS)
+    parser.add_argument("--max-reproj-error", type=float, help="px (default 2)")
+    parser.add_argument("--max-depth-error", type=float, help="relative (default 0.01)")
+    parser.add_argument("--max-normal-error", type=float, help="deg (default 10)")
+    parser.add_argument("--min-consistent", type=int, help="supporting source views (default 1)")
+    parser.add_argument("--input-type", choices=("geometric", "photometric"), help="maps to fuse")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from colmask.dense.fusion import PRESETS, fuse
+
+    changes = {
+        "max_reproj_error": args.max_reproj_error,
+        "max_depth_error": args.max_depth_error,
+        "max_normal_error_deg": args.max_normal_error,
+        "min_consistent": args.min_consistent,
+        "input_type": args.input_type,
+    }
+    options = dataclasses.replace(
+        PRESETS[args.preset], **{k: v for k, v in changes.items() if v is not None}
+    )
+    out = fuse(
+        args.dense, args.out, masks_dir=args.masks, options=options, overwrite=args.overwrite
+    )
+    print(f"fused cloud {out}; report {Path(out).parent / 'fuse_report.json'}")
+    return 0

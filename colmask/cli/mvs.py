@@ -1,0 +1,70 @@
+"""``colmask mvs DENSE [--masks DIR] [--backend NAME] [--preset NAME] [--device cpu/cuda]``."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from colmask.cli.common import add_overwrite, add_preset
+
+
+def add_parser(subparsers) -> None:
+    from colmask.dense.patchmatch import PRESETS
+
+    parser = subparsers.add_parser(
+        "mvs",
+        help="depth and normal maps of an undistorted workspace (mask-constrained)",
+        description="Dense depth and normal maps for every image of a COLMAP undistorted "
+        "workspace (images/, sparse/), written to DENSE/stereo/depth_maps/<name>.geometric.bin "
+        "and normal_maps/ in COLMAP's format, with DENSE/mvs_report.json. With --masks, "
+        "mask-invalid pixels get no depth and mask-invalid projections do not count. Images "
+        "whose maps are complete are skipped on a rerun unless --overwrite.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    parser.add_argument("dense", type=Path, help="undistorted workspace (images/, sparse/)")
+    parser.add_argument(
+        "--masks",
+        type=Path,
+        help="validity masks in the undistorted frame, COLMAP naming (0 = invalid)",
+    )
+    parser.add_argument("--backend", default="patchmatch", help="MVS backend (colmask plugins)")
+    add_preset(parser, PRESETS)
+    parser.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
+    parser.add_argument(
+        "--depth-range",
+        type=float,
+        nargs=2,
+        metavar=("MIN", "MAX"),
+        help="depth range in metres, instead of the sparse points' range",
+    )
+    add_overwrite(parser)
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import json
+
+    from colmask.dense import run as run_mvs
+
+    stereo = run_mvs(
+        args.dense,
+        args.masks,
+        backend=args.backend,
+        preset=args.preset,
+        device=args.device,
+        overwrite=args.overwrite,
+        depth_range=args.depth_range,
+    )
+    report_path = Path(args.dense) / "mvs_report.json"
+    if report_path.is_file():
+        report = json.loads(report_path.read_text())
+        skipped = report.get("skipped", [])
+        print(
+            f"{report.get('images', '?')} depth maps in {stereo}; "
+            f"{len(skipped)} image(s) skipped; report {report_path}"
+        )
+        for entry in skipped:
+            print(f"  skipped {entry['name']}: {entry['reason']}")
+    else:
+        print(f"depth maps in {stereo}")
+    return 0

@@ -1,0 +1,41 @@
+"""Dense reconstruction: MVS backends (built-in ``patchmatch``) and mask-consistent fusion.
+
+``run`` is the stage function the pipeline chains: a COLMAP undistorted
+workspace in, ``workspace/stereo`` (depth and normal maps) out.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from colmask.errors import ColmaskError
+
+
+def run(
+    workspace: str | Path,
+    masks_dir: str | Path | None = None,
+    backend: str = "patchmatch",
+    preset: str = "paper",
+    device: str = "cpu",
+    overwrite: bool = False,
+    depth_range: tuple[float, float] | None = None,
+) -> Path:
+    """Depth and normal maps for every image of ``workspace``; returns ``workspace/stereo``.
+
+    Images whose maps are already complete are skipped unless ``overwrite``.
+    ``depth_range`` (m) replaces the range taken from the sparse points.
+    """
+    from colmask import plugins
+
+    cls = plugins.get("mvs_backend", backend)
+    options = {"preset": preset, "device": device, "overwrite": overwrite}
+    if depth_range is not None:
+        options["depth_range"] = tuple(depth_range)
+    try:
+        instance = cls(**options)
+    except TypeError as exc:
+        raise ColmaskError(f"MVS backend {backend!r} does not take these options: {exc}") from exc
+    return instance.run(Path(workspace), None if masks_dir is None else Path(masks_dir))
+
+
+__all__ = ["run"]

@@ -1,0 +1,268 @@
+"""The built-in ``patchmatch`` MVS backend: a workspace in, COLMAP depth and normal maps out.
+
+Two sweeps over the images, one reference view at a time (memory does not
+grow with the image count): the photometric rounds write
+``<name>.photometric.bin``; the geometric-consistency pass, which needs every
+source's photometric depth, writes ``<name>.geometric.bin``. Beside depth and
+normal maps it writes ``cost_maps/`` (aggregated NCC cost, 2 = none),
+``confidence_maps/`` (1 - cost, clipped to [0, 1]) and ``weak_maps/``
+(1 = unreliable pixel, which fusion tests with APD's stricter threshold).
+Every file is written atomically; an image whose files all exist is skipped
+on a rerun unless ``overwrite``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from colmask.dense.patchmatch import PRESETS, DepthResult, FrameCache, PatchMatch, PatchMatchOptions
+from colmask.dense.views import ViewSelectionOptions, depth_range, rank_sources, require_points
+from colmask.dense.workspace import View, Workspace, read_workspace
+from colmask.depth_maps import depth_map_path, normal_map_path, read_array, write_array
+from colmask.errors import ColmaskError
+from colmask.files import write_json, write_text
+from colmask.hookspecs import hookimpl
+from colmask.interfaces import MVSBackend
+from colmask.mask_files import find_masks
+from colmask.progress import progress
+from colmask.report import StageTimer, gpu_peak_mib, peak_rss_mib
+
+REPORT = "mvs_report.json"
+
+
+def map_path(workspace: Path, folder: str, name: str, kind: str) -> Path:
+    return Path(workspace) / "stereo" / folder / f"{name}.{kind}.bin"
+
+
+def _paths(workspace: Path, name: str, kind: str) -> dict[str, Path]:
+    return {
+        "normal": normal_map_path(workspace, name, kind),
+        "cost": map_path(workspace, "cost_maps", name, kind),
+        "weak": map_path(workspace, "weak_maps", name, kind),
+        "depth": depth_map_path(workspace, name, kind),  # last: its presence means complete
+    }
+
+
+def read_result(workspace: Path, name: str, kind: str) -> DepthResult:
+    """The maps a finished pass wrote; a corrupt file raises naming itself."""
+    p = _paths(workspace, name, kind)
+    return DepthResult(
+        depth=read_array(p["depth"]),
+        normal=read_array(p["normal"]),
+        cost=read_array(p["cost"]),
+        weak=read_array(p["weak"]) > 0.5,
+    )
+
+
+def _write_result(workspace: Path, name: str, kind: str, res: DepthResult) -> None:
+    p = _paths(workspace, name, kind)
+    write_array(p["normal"], res.normal)
+    write_array(p["cost"], res.cost)
+    write_array(p["weak"], res.weak.astype(np.float32))
+    if kind == "geometric":
+        write_array(map_path(workspace, "confidence_maps", name, kind), np.clip(1 - res.cost, 0, 1))
+    write_array(p["depth"], res.depth)
+
+
+def _complete(workspace: Path, name: str, kind: str) -> bool:
+    return all(path.is_file() for path in _paths(workspace, name, kind).values())
+
+
+def _device(device: str):
+    import torch
+
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ColmaskError(
+            f"--device {device} requested but torch sees no CUDA device; use --device cpu"
+        )
+    if device != "cpu" and not device.startswith("cuda"):
+        raise ColmaskError(f"unknown device {device!r}; valid: cpu, cuda, cuda:N")
+    return torch.device(device)
+
+
+def write_stereo_configs(ws: Workspace, names: list[str]) -> None:
+    """``stereo/fusion.cfg`` and ``patch-match.cfg`` as image_undistorter writes them (if absent),
+    so that COLMAP's stereo_fusion can read colmask's maps."""
+    fusion_cfg = ws.stereo_dir / "fusion.cfg"
+    if not fusion_cfg.is_file():
+        write_text(fusion_cfg, "".join(f"{n}\n" for n in names))
+    pm_cfg = ws.stereo_dir / "patch-match.cfg"
+    if not pm_cfg.is_file():
+        write_text(pm_cfg, "".join(f"{n}\n__auto__, 20\n" for n in names))
+
+
+class PatchMatchBackend(MVSBackend):
+    """Mask-constrained PatchMatch in the APD-MVS family, PyTorch on CPU or CUDA."""
+
+    name = "patchmatch"
+    description = "built-in mask-constrained PatchMatch (APD-MVS family), PyTorch CPU/CUDA"
+
+    def __init__(
+        self,
+        *,
+        preset: str = "paper",
+        device: str = "cpu",
+        depth_range: tuple[float, float] | None = None,
+        overwrite: bool = False,
+        options: PatchMatchOptions | None = None,
+    ) -> None:
+        if options is None:
+            if preset not in PRESETS:
+                raise ColmaskError(
+                    f"unknown MVS preset {preset!r}; valid: {', '.join(sorted(PRESETS))}"
+                )
+            options = PRESETS[preset]
+        if depth_range is not None and not (0 < depth_range[0] < depth_range[1]):
+            raise ColmaskError(
+                f"--depth-range needs 0 < MIN < MAX, got {depth_range[0]} {depth_range[1]}"
+            )
+        self.preset, self.options, self.device_name = preset, options, device
+        self.fixed_range, self.overwrite = depth_range, overwrite
+
+    def run(self, workspace: Path, masks_dir: Path | None = None) -> Path:
+        import torch
+
+        workspace = Path(workspace)
+        device = _device(self.device_name)
+        if device.type == "cuda":
+            torch.cuda.reset_peak_memory_stats(device)
+        timer = StageTimer()
+        o = self.options
+        with timer("read_model"):
+            ws = read_workspace(workspace)
+            if self.fixed_range is None:
+                require_points(ws)
+            if masks_dir is not None:
+                find_masks(masks_dir, [v.name for v in ws.views])  # every image has a mask
+                for v in ws.views:  # sizes (undistorted frame) checked before any work
+                    ws.read_valid(v, masks_dir)
+        selection = ViewSelectionOptions(max_candidates=o.max_candidates, num_sources=o.num_sources)
+        plan: dict[int, dict[str, Any]] = {}
+        skipped: list[dict[str, str]] = []
+        with timer("view_selection"):
+            for v in ws.views:
+                ranked = rank_sources(ws, v, selection)
+                rng = self.fixed_range or depth_range(ws, v, o.depth_range_scale)
+                if not ranked:
+                    skipped.append({"name": v.name, "reason": "no usable source view"})
+                elif rng is None:
+                    skipped.append(
+                        {
+                            "name": v.name,
+                            "reason": "no sparse point in front of the camera; pass --depth-range",
+                        }
+                    )
+                else:
+                    plan[v.index] = {
+                        "sources": [i for i, _ in ranked[: o.num_sources]],
+                        "candidates": ranked,
+                        "range": rng,
+                    }
+        # a skipped image has no depth map, so it cannot serve the geometric pass either
+        for p in plan.values():
+            p["sources"] = [i for i in p["sources"] if i in plan] or p["sources"]
+
+        pm = PatchMatch(o, device)
+        cache = FrameCache(ws, masks_dir, device, o.source_cache)
+        per_image: dict[str, dict[str, Any]] = {}
+        todo = [v for v in ws.views if v.index in plan]
+
+        def frames(view: View):
+            return [cache.get(view, s) for s in o.scales]
+
+        with timer("photometric"):
+            for v in progress(todo, desc="mvs photometric", total=len(todo)):
+                if not self.overwrite and _complete(workspace, v.name, "photometric"):
+                    continue
+                start = time.perf_counter()
+                srcs = [frames(ws.views[i]) for i in plan[v.index]["sources"]]
+                res = pm.estimate(frames(v), srcs, plan[v.index]["range"], seed=v.index)
+                _write_result(workspace, v.name, "photometric", res)
+                per_image.setdefault(v.name, {})["photometric_s"] = round(
+                    time.perf_counter() - start, 3
+                )
+
+        depth_cache: dict[int, np.ndarray] = {}
+        with timer("geometric"):
+            for v in progress(todo, desc="mvs geometric", total=len(todo)):
+                if not self.overwrite and _complete(workspace, v.name, "geometric"):
+                    continue
+                start = time.perf_counter()
+                init = read_result(workspace, v.name, "photometric")
+                if o.geometric_iterations <= 0:
+                    _write_result(workspace, v.name, "geometric", init)
+                    continue
+                src_ids = plan[v.index]["sources"]
+                depths = []
+                for i in src_ids:
+                    if i not in depth_cache:
+                        path = depth_map_path(workspace, ws.views[i].name, "photometric")
+                        depth_cache[i] = read_array(path) if path.is_file() else None
+                        while len(depth_cache) > o.source_cache:
+                            depth_cache.pop(next(iter(depth_cache)))
+                    depths.append(depth_cache[i])
+                srcs = [frames(ws.views[i]) for i in src_ids]
+                res = pm.estimate(
+                    frames(v),
+                    srcs,
+                    plan[v.index]["range"],
+                    seed=v.index,
+                    init=init,
+                    source_depths=depths,
+                )
+                _write_result(workspace, v.name, "geometric", res)
+                per_image.setdefault(v.name, {})["geometric_s"] = round(
+                    time.perf_counter() - start, 3
+                )
+
+        with timer("report"):
+            write_stereo_configs(ws, [v.name for v in todo])
+            points = 0
+            images = []
+            for v in todo:
+                depth = read_array(depth_map_path(workspace, v.name, "geometric"))
+                valid = int(np.count_nonzero(depth > 0))
+                points += valid
+                entry = per_image.setdefault(v.name, {})
+                entry.update(
+                    sources=[ws.views[i].name for i in plan[v.index]["sources"]],
+                    depth_range_m=[round(x, 4) for x in plan[v.index]["range"]],
+                    valid_ratio=round(valid / depth.size, 4),
+                )
+                images.append(v.name)
+        seconds = timer.as_dict()
+        computed = [e for e in per_image.values() if "photometric_s" in e or "geometric_s" in e]
+        report: dict[str, Any] = {
+            "images": len(images),
+            "seconds": seconds,
+            "seconds_per_image": round(
+                (seconds.get("photometric", 0) + seconds.get("geometric", 0))
+                / max(len(computed), 1),
+                3,
+            ),
+            "points": points,
+            "peak_rss_mib": peak_rss_mib(),
+            "backend": self.name,
+            "preset": self.preset,
+            "device": str(device),
+            "masks": str(masks_dir) if masks_dir is not None else None,
+            "skipped": skipped,
+            "size": [ws.views[0].width, ws.views[0].height],
+            "options": dataclasses.asdict(o),
+            "per_image": per_image,
+        }
+        gpu = gpu_peak_mib() if device.type == "cuda" else None
+        if gpu is not None:
+            report["gpu_peak_mib"] = gpu
+        write_json(workspace / REPORT, report)
+        return ws.stereo_dir
+
+
+@hookimpl
+def register_mvs_backends(register) -> None:
+    register(PatchMatchBackend)
