@@ -225,3 +225,13 @@ def test_crane_hard_has_weak_boundaries(tmp_path):
     steps = np.diff(slew)
     lo = meta["weak_boundaries"][0][0]
     assert steps[lo] > 4 * np.median(steps)
+
+
+def test_interrupted_output_is_rendered_again(tmp_path):
+    from colmask.files import INCOMPLETE
+
+    out = generate(tmp_path / "s", frames=3, size=(64, 48))
+    (out / INCOMPLETE).touch()  # as if the run had died
+    generate(out, frames=2, size=(64, 48))
+    assert sorted(p.name for p in (out / "images").iterdir()) == [frame_name(0), frame_name(1)]
+    assert not (out / INCOMPLETE).exists()

@@ -16,6 +16,7 @@ Pipeline: ``presets`` -> ``camera_path`` (poses) -> ``scene`` (static site) ->
 from __future__ import annotations
 
 import os
+import shutil
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -114,6 +115,10 @@ def generate(out: str | os.PathLike, preset: str = "crane-small", seed: int = 0,
     """
     options = resolve(preset, frames=frames, size=size)
     out = prepare_output(out, overwrite=overwrite)
+    for stale in (out / "images", out / "gt"):
+        # an interrupted run is rendered again from scratch (frames are cheap); clearing
+        # first keeps frames of an earlier, longer attempt from lingering
+        shutil.rmtree(stale, ignore_errors=True)
     world = build_world(options, seed)
     k, path, site, hook, bank, renderer = (world.k, world.path, world.site, world.hook,
                                            world.bank, world.renderer)
