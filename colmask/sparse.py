@@ -28,8 +28,11 @@ nearly every point of a narrow-baseline crane sequence.
 from __future__ import annotations
 
 import json
+import os
 import shutil
+import sys
 import time
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -216,6 +219,20 @@ def _undistort(work: Path, images: Path, masks: Path | None) -> None:
         undistort_masks(dense, masks, work / "sparse" / "0", out=dense / "masks", overwrite=True)
 
 
+@contextmanager
+def _colmap_log():
+    """COLMAP's INFO log is thousands of lines per run; keep warnings unless asked for all."""
+    if os.environ.get("COLMASK_COLMAP_LOG") == "1":
+        yield
+        return
+    level = pycolmap.logging.minloglevel
+    pycolmap.logging.minloglevel = 1  # WARNING
+    try:
+        yield
+    finally:
+        pycolmap.logging.minloglevel = level
+
+
 def model_stats(model_dir: Path) -> dict:
     """Table 3 columns of one COLMAP model."""
     model = pycolmap.Reconstruction(str(model_dir))
@@ -285,7 +302,9 @@ def reconstruct(
         if stage in done:
             timer.seconds[stage] = done[stage]
             return
-        with timer(stage):
+        if os.environ.get("COLMASK_PROGRESS", "1") != "0":
+            print(f"colmask sfm: {stage} ...", file=sys.stderr, flush=True)
+        with timer(stage), _colmap_log():
             fn()
         done[stage] = timer.seconds[stage]
         write_json(state_path, state)
