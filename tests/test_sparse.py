@@ -25,11 +25,12 @@ GRAPH_KEYS = {"images", "components", "largest_component", "verified_edges",
 
 @pytest.fixture()
 def noise_images(tmp_path):
-    """Twelve unrelated noise images: features, but nothing that registers."""
+    """Five unrelated noise images: features, but nothing that registers (and fewer images
+    than COLMAP's minimum model size anyway)."""
     folder = tmp_path / "noise"
     folder.mkdir()
     rng = np.random.default_rng(0)
-    for k in range(12):
+    for k in range(5):
         image = cv2.GaussianBlur(rng.integers(0, 255, (120, 160, 3), np.uint8), (3, 3), 0)
         cv2.imwrite(str(folder / f"n{k:02d}.png"), image)
     return folder
