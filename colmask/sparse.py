@@ -285,14 +285,22 @@ def reconstruct(
     # resume only the same condition: a database never mixes masked and unmasked features
     state_path = work / STATE
     condition = _condition(images, masks, options)
-    state = json.loads(state_path.read_text()) if state_path.is_file() else None
+    # --overwrite on an interrupted run means start again, not resume
+    resumable = state_path.is_file() and not overwrite
+    state = json.loads(state_path.read_text()) if resumable else None
     if state is not None and state["condition"] != condition:
         raise ColmaskError(
             f"{work} holds an interrupted run with other images, masks or options; "
             "pass --overwrite to start again"
         )
     if state is None:
-        (work / "database.db").unlink(missing_ok=True)  # fresh database per condition
+        for stale in ("database.db", "sparse", "dense", "sfm_report.json"):
+            path = work / stale
+            if path.is_dir():
+                shutil.rmtree(path)
+            else:
+                path.unlink(missing_ok=True)
+        # fresh database per condition (Table A1): old features would keep old masks
         state = {"condition": condition, "done": {}, "mask_filter": None, "models": []}
     done: dict[str, float] = state["done"]
     timer = StageTimer()

@@ -217,3 +217,14 @@ def test_interrupted_run_resumes_after_finished_stages(crane_small, tmp_path, mo
     with pytest.raises(ColmaskError, match="already exists"):
         reconstruct(crane_small / "images", tmp_path / "w", preset="fast")
     shutil.rmtree(tmp_path / "w")
+
+
+def test_overwrite_on_an_interrupted_run_starts_again(tmp_path, noise_images):
+    work = tmp_path / "w"
+    with pytest.raises(ColmaskError):
+        reconstruct(noise_images, work, preset="fast")  # fails: stays incomplete, resumable
+    with pytest.raises(ColmaskError, match="interrupted run with other images, masks or options"):
+        reconstruct(noise_images, work, preset="paper")
+    with pytest.raises(ColmaskError, match="registered no images"):
+        reconstruct(noise_images, work, preset="paper", overwrite=True)
+    assert json.loads((work / "sfm_report.json").read_text())["preset"] == "paper"
