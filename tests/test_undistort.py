@@ -100,3 +100,21 @@ def test_workspace_refusals(workspace):
         undistort_masks(dense, masks, workspace / "sparse", overwrite=True)
     with pytest.raises(ColmaskError, match="model not found"):
         undistort_masks(dense, masks, workspace / "nope", overwrite=True)
+
+
+def test_cli(workspace):
+    import subprocess
+    import sys
+
+    out = workspace / "undistorted-masks"
+    run = subprocess.run(
+        [sys.executable, "-m", "colmask", "undistort-masks", str(workspace / "dense"),
+         "--masks", str(workspace / "masks"), "--model", str(workspace / "sparse"),
+         "-o", str(out)], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    assert len(list(out.glob("*.png"))) == 3
+    run = subprocess.run(
+        [sys.executable, "-m", "colmask", "undistort-masks", str(workspace / "dense"),
+         "--masks", str(workspace / "masks"), "--model", str(workspace / "nope")],
+        capture_output=True, text=True)
+    assert run.returncode == 2 and "colmask: error: model not found" in run.stderr
