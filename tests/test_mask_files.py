@@ -63,3 +63,16 @@ def test_failed_write_raises_and_leaves_nothing(tmp_path):
     assert [p.name for p in target.iterdir()] == ["x.png"]
     with pytest.raises(ValueError, match="H x W"):
         write_mask(tmp_path / "y.png", np.ones((2, 2, 3), bool))
+
+
+def test_png_writes_survive_pycolmap_loaded_first(tmp_path):
+    """pycolmap's bundled zlib breaks OpenCV's PNG encoder unless colmask loads cv2 first."""
+    import subprocess
+    import sys
+
+    code = (
+        "import colmask, pycolmap, numpy as np; from colmask.mask_files import write_mask; "
+        f"write_mask({str(tmp_path / 'm.png')!r}, np.ones((40, 40), bool))"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+    assert read_mask(tmp_path / "m.png").all()
