@@ -39,7 +39,7 @@ def main() -> None:
         cv2.setNumThreads(args.threads)
     options = resolve(args.preset, frames=args.frames)
     with tempfile.TemporaryDirectory() as tmp:
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), time.process_time()
         if args.profile:
             import cProfile
             import pstats
@@ -50,11 +50,15 @@ def main() -> None:
         else:
             generate(Path(tmp) / "seq", preset=args.preset, frames=args.frames)
         seconds = time.perf_counter() - start
+        cpu = time.process_time() - cpu_start
     load = os.getloadavg()[0]
+    # on a shared machine the wall clock mostly measures the neighbours; CPU seconds per
+    # frame (all threads) bound what an idle machine would do
     print(f"{args.preset}: {options.frames} frames at {options.width}x{options.height} in "
-          f"{seconds:.1f} s = {options.frames / seconds:.2f} frames/s "
-          f"(threads {args.threads or 'all'}, cores visible {len(os.sched_getaffinity(0))}, "
-          f"load average {load:.1f})")
+          f"{seconds:.1f} s = {options.frames / seconds:.2f} frames/s wall; "
+          f"{cpu / options.frames:.3f} CPU s/frame = {options.frames / cpu:.2f} frames per "
+          f"CPU second (threads {args.threads or 'all'}, cores visible "
+          f"{len(os.sched_getaffinity(0))}, load average {load:.1f})")
 
 
 if __name__ == "__main__":

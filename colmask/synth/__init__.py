@@ -128,6 +128,7 @@ def generate(out: str | os.PathLike, preset: str = "crane-small", seed: int = 0,
     border = imaging.camera_mask(width, height, options.border_px, options.border_corner_px)
     vignetting = imaging.vignette(width, height, options.vignetting)
     gains = imaging.exposure_gains(camera_rng, options.frames, options.exposure_drift)
+    sensor = imaging.SensorNoise(np.random.default_rng([seed, 7]), width * height * 3)
     track_points, track_tri, track_bary = site.mesh.sample(options.track_points, sample_rng,
                                                            site.on_site)
     scene_points, scene_tri, scene_bary = site.mesh.sample(options.scene_points, sample_rng,
@@ -142,9 +143,8 @@ def generate(out: str | os.PathLike, preset: str = "crane-small", seed: int = 0,
     for i in progress(range(options.frames), desc=f"synth {preset}", total=options.frames):
         rig = world.occluders(i)
         frame = renderer.render(path.rotation[i], path.translation[i], rig)
-        sensor_rng = np.random.default_rng([seed, 7, i])
         rgb = imaging.develop(frame.radiance, float(gains[i]), vignetting, options.noise_sigma,
-                              sensor_rng)
+                              sensor.frame())
         rgb[border] = 0
         invalid = border | frame.occluder
         overlay = None

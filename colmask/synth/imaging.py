@@ -41,14 +41,37 @@ def exposure_gains(rng: np.random.Generator, frames: int, drift: float) -> np.nd
     return np.exp(walk - walk.mean()).astype(np.float32)
 
 
+class SensorNoise:
+    """Unit Gaussian noise for a sequence of frames of ``size`` samples each.
+
+    Drawing fresh normals per frame costs more than shading it, so one pool of twice
+    the frame size is drawn once and every frame reads it from its own random offset:
+    still independent-looking, still deterministic per seed.
+    """
+
+    def __init__(self, rng: np.random.Generator, size: int):
+        self.rng, self.size = rng, size
+        self.pool = rng.standard_normal(2 * size, dtype=np.float32)
+
+    def frame(self) -> np.ndarray:
+        start = int(self.rng.integers(0, self.size))
+        return self.pool[start:start + self.size]
+
+
 def develop(radiance: np.ndarray, gain: float, vignetting: np.ndarray, noise_sigma: float,
-            rng: np.random.Generator) -> np.ndarray:
-    """[H x W x 3] linear radiance -> [H x W x 3] uint8 sRGB-like RGB with shot/read noise."""
+            noise: np.ndarray) -> np.ndarray:
+    """[H x W x 3] linear radiance -> [H x W x 3] uint8 sRGB-like RGB with shot/read noise;
+    ``noise``: H*W*3 unit normals (:class:`SensorNoise`)."""
     signal = radiance * (gain * EXPOSURE) * vignetting[..., None]
     # noise std = noise_sigma at mid grey (0.2 linear), growing with the signal (shot noise)
     sigma = noise_sigma * np.sqrt((np.clip(signal, 0, None) + 0.02) / 0.22)
-    signal = signal + sigma * rng.standard_normal(signal.shape, dtype=np.float32)
-    return np.round(255.0 * np.clip(signal, 0.0, 1.0) ** (1 / 2.2)).astype(np.uint8)
+    signal += sigma * noise.reshape(signal.shape)
+    # gamma through a 16-bit lookup table: a power per sample costs more than the render
+    index = (np.clip(signal, 0.0, 1.0) * 65535 + 0.5).astype(np.uint16)
+    return _GAMMA[index]
+
+
+_GAMMA = np.round(255.0 * np.linspace(0.0, 1.0, 65536) ** (1 / 2.2)).astype(np.uint8)
 
 
 def timestamp(image: np.ndarray, time_s: float, origin: tuple[int, int]) -> tuple[int, ...]:
