@@ -12,9 +12,10 @@ is installed).
 
 Writes ``OUT/bench_sfm.json``, ``OUT/<scene>_two_view_graph.png`` (Figure 4:
 per-boundary verified edges and inlier ratio, all conditions) and prints
-Markdown tables. Timings: ``sfm_seconds`` = features + matching + mask filter +
-verification + mapping (the paper's "SfM time"); the load average is recorded
-before and after, since the machine may be shared.
+Markdown tables. Timings: ``sfm_seconds`` = wall time of features + matching +
+mask filter + verification + mapping (the paper's "SfM time"), and
+``sfm_cpu_seconds`` the CPU time of the same stages, all threads, which a busy
+shared machine disturbs far less; the load average is recorded before and after.
 """
 
 from __future__ import annotations
@@ -63,7 +64,7 @@ def run_one(scene_dir: Path, work: Path, masks: Path | None, preset: str) -> dic
     report = json.loads((work / "sfm_report.json").read_text())
     row = {k: report[k] for k in ("input_images", "registered_images", "points3D",
                                   "mean_track_length", "mean_reprojection_error_px",
-                                  "sfm_seconds", "models", "status")}
+                                  "sfm_seconds", "sfm_cpu_seconds", "models", "status")}
     row["seconds"] = report["seconds"]
     graph = dict(report["two_view_graph"])
     row["two_view_graph"] = {k: graph[k] for k in ("images", "components", "largest_component",
@@ -82,9 +83,9 @@ def run_one(scene_dir: Path, work: Path, masks: Path | None, preset: str) -> dic
 def fmt_table(rows: list[dict]) -> str:
     lines = [
         "| scene | preset | masks | registered | sparse points | mean track length | "
-        "mean reproj. error (px) | SfM time (s) | models | median centre err / extent | "
-        "median rot. err (deg) |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "mean reproj. error (px) | SfM time (s) | SfM CPU (s) | models | "
+        "median centre err / extent | median rot. err (deg) |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in rows:
         ev = r["eval"]
@@ -95,7 +96,7 @@ def fmt_table(rows: list[dict]) -> str:
             f"| {r['scene']} | {r['preset']} | {r['masks']} | "
             f"{r['registered_images']}/{r['input_images']} | {r['points3D']} | "
             f"{r['mean_track_length']:.3f} | {reproj if reproj is None else f'{reproj:.3f}'} | "
-            f"{r['sfm_seconds']:.1f} | {len(r['models'])} | "
+            f"{r['sfm_seconds']:.1f} | {r['sfm_cpu_seconds']:.1f} | {len(r['models'])} | "
             f"{centre.get('median', float('nan')):.4f} | {rot.get('median', float('nan')):.2f} |"
         )
     return "\n".join(lines)
@@ -156,8 +157,10 @@ def main(argv: list[str] | None = None) -> int:
                         (scene, preset, "none"))
             for r in rows:
                 if (r["scene"], r["preset"]) == (scene, preset) and r["masks"] != "none":
-                    ratios[f"{scene}/{preset}/{r['masks']}"] = round(
-                        r["sfm_seconds"] / base["sfm_seconds"], 4)
+                    ratios[f"{scene}/{preset}/{r['masks']}"] = {
+                        "wall": round(r["sfm_seconds"] / base["sfm_seconds"], 4),
+                        "cpu": round(r["sfm_cpu_seconds"] / base["sfm_cpu_seconds"], 4),
+                    }
     result = {
         "command": " ".join([Path(sys.argv[0]).name, *(argv or sys.argv[1:])]),
         "load_average_before": load_before,

@@ -303,6 +303,7 @@ def reconstruct(
         # fresh database per condition (Table A1): old features would keep old masks
         state = {"condition": condition, "done": {}, "mask_filter": None, "models": []}
     done: dict[str, float] = state["done"]
+    cpu: dict[str, float] = state.setdefault("cpu_seconds", {})
     timer = StageTimer()
     database = work / "database.db"
 
@@ -312,8 +313,11 @@ def reconstruct(
             return
         if os.environ.get("COLMASK_PROGRESS", "1") != "0":
             print(f"colmask sfm: {stage} ...", file=sys.stderr, flush=True)
+        cpu_start = time.process_time()
         with timer(stage), _colmap_log():
             fn()
+        # CPU seconds of all COLMAP threads: comparable across runs on a shared machine
+        cpu.setdefault(stage, round(time.process_time() - cpu_start, 4))
         done[stage] = timer.seconds[stage]
         write_json(state_path, state)
 
@@ -352,6 +356,8 @@ def reconstruct(
         "models": state["models"],
         "seconds": seconds,
         "sfm_seconds": round(sum(seconds.get(s, 0.0) for s in SFM_STAGES), 4),
+        "cpu_seconds": cpu,
+        "sfm_cpu_seconds": round(sum(cpu.get(s, 0.0) for s in SFM_STAGES), 4),
         "wall_seconds": round(time.perf_counter() - start, 4),
         "two_view_graph": graph,
         "mask_filter": state["mask_filter"],
