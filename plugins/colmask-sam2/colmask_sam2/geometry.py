@@ -78,6 +78,8 @@ class GeometrySam2Segmenter(Segmenter):
             self.prompt_options()  # unknown prompt options fail here too
         self._predictor = None
         self._counts: Counter[str] = Counter()
+        self._pairs: Counter[str] = Counter()
+        self._warnings: Counter[str] = Counter()
 
     @property
     def predictor(self):
@@ -146,16 +148,30 @@ class GeometrySam2Segmenter(Segmenter):
         options = self.prompt_options()
         matcher = plugins.get("matcher", self.matcher_name)(**self.matcher_options)
         for found in sequence_prompts(sequence, matcher, options):
-            occluder, info = self.segment_image(sequence.read(found.index), found.points)
-            self._counts["images"] += 1
-            self._counts["images_without_prompts"] += not len(found.points)
-            yield Segmentation(
-                found.index, occluder, prompts=np.asarray(found.points, np.float32),
-                info={**found.info, **info},
-            )
+            width, height = sequence.sizes[found.index]
+            # a keypoint rescaled to full resolution may land a hair outside the frame
+            points = np.clip(np.asarray(found.points, np.float32).reshape(-1, 2), 0,
+                             [width - 1, height - 1])
+            occluder, info = self.segment_image(sequence.read(found.index), points)
+            self._record(found)
+            yield Segmentation(found.index, occluder, prompts=points, info={**found.info, **info})
+
+    def _record(self, found) -> None:
+        """Counts for the report: images, pair verdicts (each pair once), prompt warnings."""
+        self._counts["images"] += 1
+        self._counts["images_without_prompts"] += not len(found.points)
+        for stats in found.info.get("pairs", []):
+            if stats.get("pair", [None])[0] == found.index:
+                self._pairs[str(stats.get("status", "unknown"))] += 1
+        for key in found.info.get("warnings", []):
+            self._warnings[key.split(": ")[-1]] += 1
+        if not len(found.points):
+            self._warnings["no_prompts"] += 1
 
     def report(self) -> dict[str, Any]:
         return {
+            "warnings": dict(self._warnings),
+            "pairs": dict(self._pairs),
             "sam2": {
                 "config": self.config_name,
                 "checkpoint": str(self.checkpoint),

@@ -176,9 +176,12 @@ def test_geometry_sam2_over_a_sequence_with_geometric_prompts(
         np.testing.assert_array_equal(r.prompts, p.points)
         assert len(r.info["sam2_scores"]) == (1 if len(p.points) else 0)
         assert r.info["pairs"] == p.info["pairs"]
-    report = segmenter.report()["sam2"]
-    assert report["images"] == 3 and report["config"] == TINY
-    assert report["images_without_prompts"] == sum(not len(p.points) for p in expected)
+    report = segmenter.report()
+    assert report["sam2"]["images"] == 3 and report["sam2"]["config"] == TINY
+    without = sum(not len(p.points) for p in expected)
+    assert report["sam2"]["images_without_prompts"] == without
+    assert report["warnings"].get("no_prompts", 0) == without
+    assert sum(report["pairs"].values()) == 2  # pairs 0-1 and 1-2, each counted once
 
 
 def test_unknown_prompt_option_lists_the_valid_ones(tiny_checkpoint):
