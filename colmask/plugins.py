@@ -197,5 +197,9 @@ def get(kind: str, name: str) -> type[Component]:
     valid = ", ".join(names(kind)) or "none"
     message = f"unknown {kind.replace('_', ' ')} {name!r}; installed: {valid}"
     if name in KNOWN_EXTRAS:
-        message += f" (install it with: pip install 'colmask[{KNOWN_EXTRAS[name]}]')"
+        extra = KNOWN_EXTRAS[name]  # the extra brings the heavy deps, plugins/ the plugin
+        message += (
+            f" (install it with: pip install 'colmask[{extra}]' plugins/colmask-{extra}, "
+            "from a colmask checkout; see docs/plugins.md)"
+        )
     raise UnknownComponentError(message)
