@@ -235,3 +235,28 @@ def test_interrupted_output_is_rendered_again(tmp_path):
     generate(out, frames=2, size=(64, 48))
     assert sorted(p.name for p in (out / "images").iterdir()) == [frame_name(0), frame_name(1)]
     assert not (out / INCOMPLETE).exists()
+
+
+def test_texture_lookup_matches_a_direct_bilinear():
+    """The atlas + remap sampler against plain numpy bilinear on the level-0 tile, including
+    coordinates that wrap around the tile edge and negative ones."""
+    from colmask.synth.textures import TILE, _build, material_bank, material_id
+
+    bank = material_bank(1.0)
+    name = "brick"
+    tile = _build(name).astype(np.float32)
+    texel = bank.texel_m[material_id(name)]
+    rng = np.random.default_rng(1)
+    uv_px = np.concatenate([rng.uniform(-2 * TILE, 2 * TILE, (500, 2)),
+                            rng.uniform(TILE - 1, TILE, (100, 2))]).astype(np.float32)
+    got = bank.sample(np.full(len(uv_px), material_id(name), np.int32), uv_px * texel,
+                      np.full(len(uv_px), texel * 0.5, np.float32))  # footprint < texel: level 0
+    xy = uv_px - 0.5
+    x0, y0 = np.floor(xy).astype(int).T
+    fx, fy = (xy - np.floor(xy)).T[..., None]
+    t = lambda x, y: tile[y % TILE, x % TILE]  # noqa: E731
+    want = ((t(x0, y0) * (1 - fx) + t(x0 + 1, y0) * fx) * (1 - fy)
+            + (t(x0, y0 + 1) * (1 - fx) + t(x0 + 1, y0 + 1) * fx) * fy)
+    # remap interpolates with 1/32 px weights and the atlas is 16-bit
+    assert np.abs(got - want).max() < 0.02
+    assert np.abs(got - want).mean() < 0.002

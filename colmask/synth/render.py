@@ -136,8 +136,11 @@ class Renderer:
         if len(ground):
             # bare ground: dirt blended with gravel, whose texture runs at another angle
             # and offset so the two repeat patterns never line up
-            gravel = self.bank.sample(np.full(len(ground), GRAVEL, np.int32),
-                                      uv[ground] @ GRAVEL_UV_ROTATION + 17.0, footprint[ground])
+            u, v = uv[ground, 0], uv[ground, 1]
+            (c, s), (ms, c2) = GRAVEL_UV_ROTATION
+            gravel_uv = np.stack([u * c + v * ms + 17.0, u * s + v * c2 + 17.0], axis=1)
+            gravel = self.bank.sample(np.full(len(ground), GRAVEL, np.int32), gravel_uv,
+                                      footprint[ground])
             weight = fields[ground, 1:]
             albedo[ground] += (gravel - albedo[ground]) * weight
         albedo *= fields[:, :1]
@@ -145,7 +148,12 @@ class Renderer:
         if self.shadows:
             lit = np.flatnonzero(surfaces.sunny[prim])
             shadow_rays = np.empty((len(lit), 6), np.float32)
-            shadow_rays[:, :3] = points[lit] + surfaces.normals[prim[lit]] * 0.02
+            # start 2 cm off the surface so a ray does not hit its own triangle
+            if len(lit) == len(prim):
+                np.multiply(surfaces.normals[prim], np.float32(0.02), out=shadow_rays[:, :3])
+                shadow_rays[:, :3] += points
+            else:
+                shadow_rays[:, :3] = points[lit] + surfaces.normals[prim[lit]] * 0.02
             shadow_rays[:, 3:] = SUN
             blocked = lit[self.scene.test_occlusions(o3d.core.Tensor(shadow_rays)).numpy()]
             light[blocked] = surfaces.shaded[prim[blocked]]

@@ -18,6 +18,8 @@ import skimage.data
 
 TILE = 512  # px, every material tile is TILE x TILE
 REMAP_ROW = 1024  # samples per row of the maps handed to cv2.remap
+_HALVINGS = np.float32(0.5) ** np.arange(16, dtype=np.float32)  # 2^-level
+_SIZES = (TILE >> np.arange(16)).astype(np.float32)  # tile size of each level, px
 
 #: material name -> texel size in metres (so a 512 px tile covers 512 * texel m)
 TEXEL_M: dict[str, float] = {
@@ -127,32 +129,47 @@ class MaterialBank:
     def sample(self, material: np.ndarray, uv_m: np.ndarray, footprint_m: np.ndarray) -> np.ndarray:
         """Trilinear lookup: material [N] int, uv_m [N x 2] m, footprint_m [N] m per pixel
         -> [N x 3] float32 albedo."""
-        if len(material) == 0:
+        n = len(material)
+        if n == 0:
             return np.zeros((0, 3), np.float32)
-        texel = self.texel_m[material]
-        lod = np.log2(np.maximum(footprint_m / texel, 1e-6))
-        lod = np.clip(lod, 0.0, self.levels - 1.001).astype(np.float32)
+        levels = self.levels
+        inv_texel = (1.0 / self.texel_m)[material]
+        lod = np.log2(np.maximum(footprint_m * inv_texel, np.float32(1e-6)))
+        np.clip(lod, 0.0, levels - 1.001, out=lod)
         fine = lod.astype(np.int32)
         weight = (lod - fine)[:, None]
-        texel_uv = uv_m / texel[:, None]
-        a = self._bilinear(material, texel_uv, fine)
-        b = self._bilinear(material, texel_uv, fine + 1)
-        return a + (b - a) * weight
+        # texel coordinates of both mip levels, sampled by one remap call; all float32
+        scale = inv_texel * _HALVINGS[fine]
+        size = _SIZES[fine]
+        where = material * levels + fine  # row of (material, level) in the flat origin table
+        row0 = self.origin.reshape(-1, 2)[:, 1]  # blocks are stacked: x origin is always 0
+        xy = np.empty((2, n, 2), np.float32)
+        for k in (0, 1):
+            level_xy = xy[k]
+            np.multiply(uv_m, scale[:, None], out=level_xy)
+            level_xy -= 0.5  # texel centres sit at half-integer coordinates
+            # wrap into [0, S); np.remainder is several times slower than this
+            level_xy -= np.floor(level_xy * (1 / size)[:, None]) * size[:, None]
+            level_xy[:, 1] += row0[where + k]
+            scale *= 0.5
+            size *= 0.5
+        taps = self._remap(xy.reshape(-1, 2)).astype(np.float32)
+        fine_rgb, coarse_rgb = taps[:n], taps[n:]
+        coarse_rgb -= fine_rgb
+        coarse_rgb *= weight
+        fine_rgb += coarse_rgb
+        fine_rgb *= 1 / 65535
+        return fine_rgb
 
-    def _bilinear(self, material, texel_uv, level) -> np.ndarray:
-        size = (TILE >> level).astype(np.float32)[:, None]
-        # texel centres sit at half-integer coordinates; wrap into [0, S)
-        xy = texel_uv / (2.0 ** level)[:, None].astype(np.float32) - 0.5
-        xy -= np.floor(xy / size) * size
-        xy += self.origin[material, level]
+    def _remap(self, xy: np.ndarray) -> np.ndarray:
+        """Bilinear taps of the atlas at [N x 2] px -> [N x 3] uint16."""
         # remap wants maps narrower than SHRT_MAX: fold the N samples into rows of 1024
         n = len(xy)
         folded = np.zeros((-(-n // REMAP_ROW) * REMAP_ROW, 2), np.float32)
         folded[:n] = xy
-        folded = folded.reshape(-1, REMAP_ROW, 2)
-        out = cv2.remap(self.atlas, folded, None, cv2.INTER_LINEAR,
+        out = cv2.remap(self.atlas, folded.reshape(-1, REMAP_ROW, 2), None, cv2.INTER_LINEAR,
                         borderMode=cv2.BORDER_REPLICATE)
-        return out.reshape(-1, 3)[:n].astype(np.float32) * (1 / 65535)
+        return out.reshape(-1, 3)[:n]
 
 
 @lru_cache(maxsize=4)
