@@ -103,3 +103,16 @@ def test_cli_writes_json(tmp_path, gt):
     assert run.returncode == 0, run.stderr
     assert "registered" in run.stdout
     assert json.loads(out.read_text())["fraction_registered"] == 1.0
+
+
+def test_a_collapsed_model_gets_bounded_errors():
+    """Most cameras piled on one spot: no minority fit may blow the errors up."""
+    rng = np.random.default_rng(1)
+    tgt = rng.uniform(-10, 10, (20, 3))
+    src = np.zeros_like(tgt) + rng.normal(0, 1e-3, tgt.shape)
+    src[:3] = tgt[:3]  # three cameras happen to be right
+    sim, inliers = align(src, tgt, threshold=0.2)
+    m = np.asarray(sim.matrix())
+    errors = np.linalg.norm(src @ m[:, :3].T + m[:, 3] - tgt, axis=1)
+    assert inliers.all()  # least squares over all
+    assert errors.max() < 2 * np.linalg.norm(tgt.max(0) - tgt.min(0))

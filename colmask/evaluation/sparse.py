@@ -3,7 +3,9 @@
 Images are matched by name. The model is brought into the ground-truth frame
 by a Sim(3) on camera centres (SfM has no metric scale or datum): LO-RANSAC
 with a threshold of 2% of the scene extent, then a least-squares refit on its
-inliers, so a few badly placed cameras do not drag the others.
+inliers, so a few badly placed cameras do not drag the others. When fewer
+than half the cameras are inliers (a broken model) the fit is least squares
+over all of them, which keeps the errors of a collapsed model meaningful.
 
 - ``fraction_registered``: ground-truth images registered in the model.
 - ``rotation_error_deg``: angle of R_gt * R_aligned^T per image.
@@ -74,7 +76,9 @@ def align(src: np.ndarray, tgt: np.ndarray, threshold: float) -> tuple[pycolmap.
         sim = sim["tgt_from_src"] if isinstance(sim, dict) else sim
         residual = np.linalg.norm(_apply(sim, src) - tgt, axis=1)
         inliers = residual <= threshold
-        if inliers.sum() >= 3:
+        # a fit to a small minority can extrapolate the rest to absurd errors; below half,
+        # least squares over all cameras (its error is bounded by the ground truth's spread)
+        if inliers.sum() >= max(3, len(src) / 2):
             refit = pycolmap.estimate_sim3d(src[inliers], tgt[inliers])
             if refit is not None:
                 return refit, inliers
