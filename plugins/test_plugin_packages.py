@@ -1,0 +1,76 @@
+"""The plugin packages' metadata, checked without installing them or their heavy deps.
+
+Each plugin folder must be an installable package whose ``colmask`` entry point
+names an existing module, and the components it defines must be exactly the
+ones ``colmask.plugins.KNOWN_EXTRAS`` sends users to it for.
+"""
+
+from __future__ import annotations
+
+import ast
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from colmask.plugins import KNOWN_EXTRAS
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    tomllib = pytest.importorskip("tomli")
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+PLUGINS = sorted(p.parent for p in HERE.glob("colmask-*/pyproject.toml"))
+
+
+def _component_names(package: Path) -> set[str]:
+    """``name = "..."`` class attributes of the classes defined in a package's modules."""
+    names = set()
+    for module in package.rglob("*.py"):
+        for node in ast.walk(ast.parse(module.read_text())):
+            if isinstance(node, ast.ClassDef):
+                for stmt in node.body:
+                    if (isinstance(stmt, ast.Assign) and len(stmt.targets) == 1
+                            and getattr(stmt.targets[0], "id", None) == "name"
+                            and isinstance(stmt.value, ast.Constant)):
+                        names.add(stmt.value.value)
+    return names
+
+
+def test_every_known_extra_has_its_plugin_folder():
+    assert {p.name for p in PLUGINS} == {f"colmask-{e}" for e in set(KNOWN_EXTRAS.values())}
+
+
+@pytest.mark.parametrize("folder", PLUGINS, ids=lambda p: p.name)
+def test_plugin_package_metadata(folder):
+    meta = tomllib.loads((folder / "pyproject.toml").read_text())
+    project = meta["project"]
+    assert project["name"] == folder.name
+    assert "colmask" in project["dependencies"]
+    (entry_name, target), = project["entry-points"]["colmask"].items()
+    # colmask looks the plugin's version up by the entry point's name
+    assert entry_name == folder.name
+    module = folder / (target.replace(".", "/") + ".py")
+    assert module.is_file(), f"{target} of {folder.name} does not exist"
+    assert "hookimpl" in module.read_text() and "from colmask import hookimpl" in module.read_text()
+    assert (folder / "README.md").is_file() and list((folder / "tests").glob("test_*.py"))
+
+    extra = folder.name.removeprefix("colmask-")
+    expected = {name for name, e in KNOWN_EXTRAS.items() if e == extra}
+    package = folder / target.split(".")[0]
+    assert _component_names(package) == expected
+    core_extras = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"][
+        "optional-dependencies"
+    ]
+    assert core_extras[extra], f"colmask[{extra}] installs nothing"
+    assert not any(d.startswith("colmask-") for d in core_extras[extra])  # not on PyPI
+
+
+def test_install_script_parses():
+    subprocess.run(["bash", "-n", str(HERE / "install-all.sh")], check=True)
+    text = (HERE / "install-all.sh").read_text()
+    for folder in PLUGINS:
+        assert folder.name in text
