@@ -71,6 +71,8 @@ def run_one(scene_dir: Path, work: Path, masks: Path | None, preset: str) -> dic
                                                    "verified_edges", "weighted_inlier_ratio",
                                                    "weakest_boundary")}
     row["_graph"] = graph
+    row["boundaries"] = [[b["verified_edges"], b["weighted_inlier_ratio"]]
+                         for b in graph["boundaries"]]
     if report["status"] == "ok":
         pose = evaluate(work / "sparse" / "0", scene_dir / "gt" / "sparse")
         row["eval"] = {k: pose[k] for k in ("fraction_registered", "rotation_error_deg",
@@ -103,14 +105,19 @@ def fmt_table(rows: list[dict]) -> str:
 
 
 def fmt_graph(rows: list[dict]) -> str:
+    """Table 4; every condition at the weakest boundary of the no-mask run, as the paper
+    compares both at the boundary where plain SfM broke."""
     lines = ["| scene | preset | masks | graph images | components | largest component | "
-             "verified edges | weighted inlier ratio | weakest boundary (after) | "
+             "verified edges | weighted inlier ratio | boundary (after frame) | "
              "cross edges | boundary inlier ratio | largest registered model |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
         g = r["two_view_graph"]
-        w = g["weakest_boundary"] or {}
-        ratio = w.get("weighted_inlier_ratio")
+        base = next(b for b in rows if (b["scene"], b["preset"], b["masks"]) ==
+                    (r["scene"], r["preset"], "none"))
+        k = (base["two_view_graph"]["weakest_boundary"] or {}).get("index")
+        edges, ratio = r["boundaries"][k] if k is not None else (None, None)
+        w = {"after": None if k is None else f"{k}-{k + 1}", "verified_edges": edges}
         lines.append(
             f"| {r['scene']} | {r['preset']} | {r['masks']} | {g['images']} | {g['components']} | "
             f"{g['largest_component']} | {g['verified_edges']} | "
