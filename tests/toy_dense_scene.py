@@ -18,8 +18,9 @@ BOX = (np.array([-0.6, -0.5, 0.0]), np.array([0.5, 0.6, 0.8]))  # m, world min /
 
 def _texture(rng: np.random.Generator) -> np.ndarray:
     noise = rng.random((512, 512)).astype(np.float32)
-    fine = cv2.GaussianBlur(noise, (0, 0), 1.2)
-    coarse = cv2.GaussianBlur(noise, (0, 0), 6.0)
+    # the finest detail spans ~2 px at 128-160 px wide: no aliasing that differs per view
+    fine = cv2.GaussianBlur(noise, (0, 0), 4.0)
+    coarse = cv2.GaussianBlur(noise, (0, 0), 12.0)
     tex = 0.6 * (fine - fine.mean()) / fine.std() + 0.4 * (coarse - coarse.mean()) / coarse.std()
     return np.clip(128 + 40 * tex, 0, 255).astype(np.float32)
 
@@ -42,7 +43,7 @@ def look_at(center: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndar
     return R, -R @ center
 
 
-def render(K, R, t, size, tex, occluder=None):
+def render(K, R, t, size, tex, occluder=None, box=True):
     """Grey image [H x W] float32, z-depth [H x W] without the occluder, occluder mask [H x W]."""
     w, h = size
     xs, ys = np.meshgrid(np.arange(w), np.arange(h))
@@ -60,7 +61,7 @@ def render(K, R, t, size, tex, occluder=None):
         t2 = (hi - origin) / rays
     tmin = np.nanmax(np.minimum(t1, t2), 1)
     tmax = np.nanmin(np.maximum(t1, t2), 1)
-    s_box = np.where((tmax >= tmin) & (tmin > 0), tmin, np.inf)
+    s_box = np.where((tmax >= tmin) & (tmin > 0) & box, tmin, np.inf)
     s = np.minimum(s_ground, s_box)
     X = origin + rays * s[:, None]
     on_box = s_box < s_ground
@@ -91,6 +92,7 @@ def build(
     occluder: bool = False,
     seed: int = 0,
     model_points: bool = True,
+    box: bool = True,
 ) -> dict:
     """Write ``root/images``, ``root/sparse`` (text), ``root/masks``; return the ground truth."""
     rng = np.random.default_rng(seed)
@@ -110,11 +112,11 @@ def build(
         if occluder:  # a bar that moves across the frames (only one frame sees it at a place)
             x0 = int(w * (0.15 + 0.5 * i / max(n_views - 1, 1)))
             occ_box = (x0, int(0.2 * h), x0 + w // 6, int(0.8 * h))
-        gray, depth, occ = render(K, R, t, size, tex, occ_box)
+        gray, depth, occ = render(K, R, t, size, tex, occ_box, box)
         name = f"view_{i:02d}.png"
         cv2.imwrite(str(root / "images" / name), np.clip(gray, 0, 255).astype(np.uint8))
         cv2.imwrite(str(root / "masks" / f"{name}.png"), np.where(occ, 0, 255).astype(np.uint8))
-        views.append({"name": name, "R": R, "t": t, "depth": depth, "occ": occ})
+        views.append({"name": name, "R": R, "t": t, "depth": depth, "occ": occ, "K": K})
 
     # sparse points: samples on the true surface, observed by every view that sees them unoccluded
     points = []
@@ -165,3 +167,11 @@ def synth_workspace(sequence: Path, out: Path) -> Path:
     if not (out / "masks").is_dir():
         shutil.copytree(sequence / "gt" / "masks", out / "masks")
     return out
+
+
+def ground_normals(view: dict) -> np.ndarray:
+    """[H x W x 3] camera-frame normal of the ground plane (z up), facing the camera."""
+    n = view["R"] @ np.array([0.0, 0.0, 1.0])
+    n = -n if n[2] > 0 else n
+    h, w = view["depth"].shape
+    return np.broadcast_to(n.astype(np.float32), (h, w, 3)).copy()

@@ -37,6 +37,9 @@ def add_parser(subparsers) -> None:
         metavar=("MIN", "MAX"),
         help="depth range in metres, instead of the sparse points' range",
     )
+    parser.add_argument(
+        "--threads", type=int, help="CPU threads for torch (default: all; 1 on a busy machine)"
+    )
     add_overwrite(parser)
     parser.set_defaults(func=run)
 
@@ -54,6 +57,7 @@ def run(args: argparse.Namespace) -> int:
         device=args.device,
         overwrite=args.overwrite,
         depth_range=args.depth_range,
+        threads=args.threads,
     )
     report_path = Path(args.dense) / "mvs_report.json"
     if report_path.is_file():

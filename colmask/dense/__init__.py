@@ -19,11 +19,13 @@ def run(
     device: str = "cpu",
     overwrite: bool = False,
     depth_range: tuple[float, float] | None = None,
+    threads: int | None = None,
 ) -> Path:
     """Depth and normal maps for every image of ``workspace``; returns ``workspace/stereo``.
 
     Images whose maps are already complete are skipped unless ``overwrite``.
-    ``depth_range`` (m) replaces the range taken from the sparse points.
+    ``depth_range`` (m) replaces the range taken from the sparse points; ``threads``
+    sets torch's CPU threads (default: torch's own).
     """
     from colmask import plugins
 
@@ -31,6 +33,8 @@ def run(
     options = {"preset": preset, "device": device, "overwrite": overwrite}
     if depth_range is not None:
         options["depth_range"] = tuple(depth_range)
+    if threads is not None:
+        options["threads"] = threads
     try:
         instance = cls(**options)
     except TypeError as exc:

@@ -110,6 +110,7 @@ class PatchMatchBackend(MVSBackend):
         depth_range: tuple[float, float] | None = None,
         overwrite: bool = False,
         options: PatchMatchOptions | None = None,
+        threads: int | None = None,
     ) -> None:
         if options is None:
             if preset not in PRESETS:
@@ -123,12 +124,17 @@ class PatchMatchBackend(MVSBackend):
             )
         self.preset, self.options, self.device_name = preset, options, device
         self.fixed_range, self.overwrite = depth_range, overwrite
+        # torch's CPU threads; None = torch's default (all cores). On a machine shared with
+        # other jobs, 1 is much faster: idle-spinning worker threads starve each other
+        self.threads = threads
 
     def run(self, workspace: Path, masks_dir: Path | None = None) -> Path:
         import torch
 
         workspace = Path(workspace)
         device = _device(self.device_name)
+        if self.threads is not None:
+            torch.set_num_threads(max(1, int(self.threads)))
         if device.type == "cuda":
             torch.cuda.reset_peak_memory_stats(device)
         timer = StageTimer()
@@ -175,13 +181,18 @@ class PatchMatchBackend(MVSBackend):
         def frames(view: View):
             return [cache.get(view, s) for s in o.scales]
 
+        def full(view: View):
+            return None if o.scales[-1] == 1 else cache.get(view, 1)
+
         with timer("photometric"):
             for v in progress(todo, desc="mvs photometric", total=len(todo)):
                 if not self.overwrite and _complete(workspace, v.name, "photometric"):
                     continue
                 start = time.perf_counter()
                 srcs = [frames(ws.views[i]) for i in plan[v.index]["sources"]]
-                res = pm.estimate(frames(v), srcs, plan[v.index]["range"], seed=v.index)
+                res = pm.estimate(
+                    frames(v), srcs, plan[v.index]["range"], seed=v.index, full=full(v)
+                )
                 _write_result(workspace, v.name, "photometric", res)
                 per_image.setdefault(v.name, {})["photometric_s"] = round(
                     time.perf_counter() - start, 3
@@ -214,6 +225,7 @@ class PatchMatchBackend(MVSBackend):
                     seed=v.index,
                     init=init,
                     source_depths=depths,
+                    full=full(v),
                 )
                 _write_result(workspace, v.name, "geometric", res)
                 per_image.setdefault(v.name, {})["geometric_s"] = round(
@@ -250,6 +262,7 @@ class PatchMatchBackend(MVSBackend):
             "backend": self.name,
             "preset": self.preset,
             "device": str(device),
+            "threads": torch.get_num_threads() if device.type == "cpu" else None,
             "masks": str(masks_dir) if masks_dir is not None else None,
             "skipped": skipped,
             "size": [ws.views[0].width, ws.views[0].height],

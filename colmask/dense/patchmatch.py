@@ -73,11 +73,14 @@ class PatchMatchOptions:
 
 PRESETS = {
     "paper": PatchMatchOptions(),
+    # half-resolution matching, upsampled along the planes: a quarter of the pixels
     "fast": PatchMatchOptions(
-        iterations=(3, 1),
+        scales=(4, 2),
+        iterations=(3, 2),
         sparse_window=True,
         refine_candidates=2,
         far_lines=(3, 7, 11, 15, 19, 23),
+        anchor_directions=4,
     ),
 }
 
@@ -189,6 +192,15 @@ def window_offsets(radius: int, step: int, sparse: bool = False) -> np.ndarray:
     return offsets.astype(np.int64)
 
 
+def _resize_nearest(t: torch.Tensor, shape: tuple[int, int]) -> torch.Tensor:
+    """[H x W] or [H x W x C] map resampled to ``shape`` (nearest; a no-op at that size)."""
+    if tuple(t.shape[:2]) == tuple(shape):
+        return t
+    x = t[None, None] if t.ndim == 2 else t.permute(2, 0, 1)[None]
+    x = F.interpolate(x.float(), size=tuple(shape), mode="nearest")[0]
+    return x[0] if t.ndim == 2 else x.permute(1, 2, 0)
+
+
 def _propagation_regions(far_lines: tuple[int, ...]) -> list[np.ndarray]:
     """ACMM's eight candidate regions: four near V shapes and four far lines, as (dx, dy) px.
 
@@ -263,6 +275,7 @@ class PatchMatch:
         seed: int = 0,
         init: DepthResult | None = None,
         source_depths: list[np.ndarray | None] | None = None,
+        full: Frame | None = None,
     ) -> DepthResult:
         """Depth of ``ref`` (one Frame per scale in ``options.scales``) from ``sources``.
 
@@ -270,6 +283,9 @@ class PatchMatch:
         this runs the photometric rounds (random init, coarse to fine); with it
         (full-scale maps) the geometric-consistency passes against
         ``source_depths`` ([H_s x W_s] float32 z-depth per source, 0 = none).
+        Maps of another size than the last scale's are resampled (nearest). ``full``:
+        the full-resolution reference Frame; when the last scale is coarser, the result
+        is upsampled to it along each pixel's plane.
         """
         if len(ref) != len(self.o.scales) or any(len(s) != len(ref) for s in sources):
             raise ValueError("ref and every source need one Frame per scale")
@@ -303,7 +319,7 @@ class PatchMatch:
             self._evaluate_current(state, state.valid.nonzero().squeeze(1))
             for it in range(self.o.geometric_iterations):
                 self._iteration(state, it + self.o.iterations[-1])
-        return self._result(state)
+        return self._result(state, full)
 
     # --- set-up -------------------------------------------------------------------------
 
@@ -328,9 +344,7 @@ class PatchMatch:
                 else torch.as_tensor(depths[i], device=self.device)
             )
             if d is not None and tuple(d.shape) != s.shape:
-                raise ValueError(
-                    f"source depth {tuple(d.shape)} does not match its image {s.shape}"
-                )
+                d = _resize_nearest(d, s.shape)
             self.src_depth.append(d)
         self.geometric = depths is not None
 
@@ -373,12 +387,13 @@ class PatchMatch:
             fine.depth[idx], fine.normal[idx] = d[:, 0], n[:, 0]
 
     def _load(self, st: _Reference, init: DepthResult) -> None:
-        dev = self.device
-        st.depth = torch.as_tensor(init.depth, device=dev).reshape(-1).float().clone()
-        st.normal = F.normalize(
-            torch.as_tensor(init.normal, device=dev).reshape(-1, 3).float(), dim=-1
-        )
-        st.weak = torch.as_tensor(init.weak, device=dev).reshape(-1).bool()
+        dev, shape = self.device, (st.H, st.W)
+        depth = _resize_nearest(torch.as_tensor(init.depth, device=dev).float(), shape)
+        normal = _resize_nearest(torch.as_tensor(init.normal, device=dev).float(), shape)
+        weak = _resize_nearest(torch.as_tensor(init.weak, device=dev).float(), shape)
+        st.depth = depth.reshape(-1).clone()
+        st.normal = F.normalize(normal.reshape(-1, 3), dim=-1)
+        st.weak = weak.reshape(-1) > 0.5
         missing = st.valid & (st.depth <= 0)
         if missing.any():  # rejected photometric pixels get a fresh start
             idx = missing.nonzero().squeeze(1)
@@ -495,7 +510,7 @@ class PatchMatch:
         rays = st.rays[idx]  # [N x 3]
         # plane n.X + d = 0 through X = z K^-1 p; m = n / d as a row vector times K_r^-1
         d = -depth * (normal * rays[:, None, :]).sum(-1)  # [N x K]
-        mK = (normal / d[..., None]) @ st.K_inv  # [N x K x 3]
+        mK = (normal / d.clamp_min(1e-9)[..., None]) @ st.K_inv  # [N x K x 3]
 
         # reference side: the centre window, and for weak pixels with anchors, 3 x 3 anchor windows
         r, w = self._ref_samples(st, idx, self.window, None)
@@ -592,7 +607,9 @@ class PatchMatch:
             valids.append(ok)
         cost = torch.stack(costs, -1)  # [N x K x V]
         valid = torch.stack(valids, -1)
-        return self._aggregate(cost, valid, it, depth, st)
+        agg = self._aggregate(cost, valid, it, depth, st)
+        # a plane seen from behind (n . ray >= 0) is no hypothesis at all
+        return torch.where(d > 1e-9, agg, torch.full_like(agg, math.inf))
 
     def _reprojection_error(self, st, v, idx, sx, sy, flat, ok) -> torch.Tensor:
         """Forward-backward reprojection error (px, capped) through source ``v``'s depth map."""
@@ -725,14 +742,46 @@ class PatchMatch:
 
     # --- output -------------------------------------------------------------------------
 
-    def _result(self, st: _Reference) -> DepthResult:
+    def _result(self, st: _Reference, full: Frame | None = None) -> DepthResult:
         ok = st.valid & torch.isfinite(st.cost) & (st.cost < self.o.max_cost)
         depth = torch.where(ok, st.depth, torch.zeros_like(st.depth))
         normal = torch.where(ok[:, None], st.normal, torch.zeros_like(st.normal))
         cost = torch.where(torch.isfinite(st.cost), st.cost, torch.full_like(st.cost, 2.0))
+        cost = cost.clamp_max(2.0)
+        weak = st.weak & st.valid
+        H, W = st.H, st.W
+        if full is not None and full.shape != (H, W):
+            depth, normal, cost, weak = self._plane_upsample(st, full, depth, normal, cost, weak)
+            H, W = full.shape
         return DepthResult(
-            depth=depth.reshape(st.H, st.W).cpu().numpy().astype(np.float32),
-            normal=normal.reshape(st.H, st.W, 3).cpu().numpy().astype(np.float32),
-            cost=cost.clamp_max(2.0).reshape(st.H, st.W).cpu().numpy().astype(np.float32),
-            weak=(st.weak & st.valid).reshape(st.H, st.W).cpu().numpy(),
+            depth=depth.reshape(H, W).cpu().numpy().astype(np.float32),
+            normal=normal.reshape(H, W, 3).cpu().numpy().astype(np.float32),
+            cost=cost.reshape(H, W).cpu().numpy().astype(np.float32),
+            weak=weak.reshape(H, W).cpu().numpy(),
         )
+
+    def _plane_upsample(self, st: _Reference, full: Frame, depth, normal, cost, weak):
+        """Each full-resolution pixel takes its coarse pixel's plane, intersected with its own
+        ray (sharper than nearest-neighbour depth on slanted surfaces); mask at full size."""
+        H, W = full.shape
+        ys, xs = torch.meshgrid(
+            torch.arange(H, device=self.device), torch.arange(W, device=self.device), indexing="ij"
+        )
+        xs, ys = xs.reshape(-1), ys.reshape(-1)
+        cx = ((xs + 0.5) * st.W / W).long().clamp(0, st.W - 1)
+        cy = ((ys + 0.5) * st.H / H).long().clamp(0, st.H - 1)
+        c = cy * st.W + cx
+        pix = torch.stack([xs, ys, torch.ones_like(xs)], 1).float()
+        K_inv = torch.as_tensor(np.linalg.inv(full.K), dtype=torch.float32, device=self.device)
+        rays = pix @ K_inv.T
+        n, z_c = normal[c], depth[c]
+        num = z_c * (n * st.rays[c]).sum(-1)
+        den = (n * rays).sum(-1)
+        facing = den < -1e-6
+        z = torch.where(facing, num / torch.where(facing, den, -torch.ones_like(den)), z_c)
+        # a plane that runs away within one coarse pixel keeps the coarse depth
+        z = torch.where((z - z_c).abs() < 0.05 * z_c, z, z_c)
+        valid = full.valid.reshape(-1) & (z_c > 0)
+        z = torch.where(valid, z, torch.zeros_like(z))
+        n = torch.where(valid[:, None], n, torch.zeros_like(n))
+        return z, n, cost[c], weak[c] & valid

@@ -1,0 +1,231 @@
+"""The built-in masked PatchMatch: geometry, mask constraints, depth accuracy on a toy scene."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import torch
+import toy_dense_scene as toy
+
+from colmask.cli import main
+from colmask.dense import run
+from colmask.dense.builtin import PatchMatchBackend, read_result
+from colmask.dense.patchmatch import (
+    PRESETS,
+    FrameCache,
+    PatchMatch,
+    _propagation_regions,
+    _Reference,
+    window_offsets,
+)
+from colmask.dense.views import ViewSelectionOptions, depth_range, rank_sources
+from colmask.dense.workspace import read_workspace
+from colmask.depth_maps import depth_map_path, read_array
+from colmask.errors import ColmaskError
+
+#: small and quick, but every stage present (two scales, deformable, geometric pass)
+QUICK = dataclasses.replace(
+    PRESETS["fast"], scales=(2, 1), iterations=(2, 1), geometric_iterations=1
+)
+
+
+def test_presets_follow_table_a1():
+    paper = PRESETS["paper"]
+    assert paper.scales == (2, 1) and paper.iterations == (3, 3)
+    assert paper.num_sources == 4 and paper.max_candidates == 32
+    assert (paper.sigma_spatial, paper.sigma_color) == (5.0, 3.0)
+    assert paper.depth_range_scale == (0.6, 1.2)
+    offsets = window_offsets(paper.window_radius, paper.window_step)
+    assert sorted(set(offsets[:, 0].tolist())) == [-5, -3, -1, 1, 3, 5] and len(offsets) == 36
+    anchor = window_offsets(paper.anchor_radius, paper.anchor_step)
+    assert sorted(set(anchor[:, 0].tolist())) == [-5, 0, 5] and len(anchor) == 9
+    assert len(window_offsets(5, 2, sparse=True)) == 18
+
+
+def test_propagation_draws_from_the_other_colour():
+    regions = _propagation_regions(PRESETS["paper"].far_lines)
+    assert len(regions) == 8
+    for region in regions:
+        assert np.all((np.abs(region).sum(1) % 2) == 1)  # odd offset: other checkerboard colour
+
+
+@pytest.fixture(scope="module")
+def plane(tmp_path_factory):
+    root = tmp_path_factory.mktemp("plane")
+    gt = toy.build(root, size=(128, 96), n_views=4, box=False, occluder=True)
+    return root, gt
+
+
+def _estimate(root, view_index, options, masks=True):
+    ws = read_workspace(root)
+    view = ws.views[view_index]
+    cache = FrameCache(ws, root / "masks" if masks else None, torch.device("cpu"), 8)
+    sources = [i for i, _ in rank_sources(ws, view, ViewSelectionOptions())[: options.num_sources]]
+    pm = PatchMatch(options, "cpu")
+    frames = [cache.get(view, s) for s in options.scales]
+    srcs = [[cache.get(ws.views[i], s) for s in options.scales] for i in sources]
+    return pm.estimate(frames, srcs, depth_range(ws, view), seed=1), ws, view
+
+
+def test_depth_on_a_textured_plane_is_accurate(plane):
+    root, gt = plane
+    res, _, _ = _estimate(root, 0, QUICK)
+    truth = gt["views"][0]["depth"]
+    ok = res.depth > 0
+    assert ok.mean() > 0.6
+    rel = np.abs(res.depth[ok] - truth[ok]) / truth[ok]
+    assert np.median(rel) < 0.02  # random hypotheses would be ~30 % off
+    # normals face the camera: n . K^-1 p < 0
+    ys, xs = np.nonzero(ok)
+    rays = np.stack([xs, ys, np.ones_like(xs)], 1) @ np.linalg.inv(gt["K"]).T
+    assert np.all(np.sum(res.normal[ok] * rays, 1) < 0)
+
+
+def test_masked_reference_pixels_get_no_depth(plane):
+    root, gt = plane
+    res, _, _ = _estimate(root, 1, QUICK)
+    occ = gt["views"][1]["occ"]
+    assert occ.any() and np.all(res.depth[occ] == 0)
+    unmasked, _, _ = _estimate(root, 1, QUICK, masks=False)
+    assert np.count_nonzero(unmasked.depth[occ]) > 0.3 * occ.sum()
+
+
+def test_hypothesis_without_valid_source_is_rejected(plane, tmp_path):
+    """Eq. 17: every source masked out entirely -> no hypothesis survives, no depth anywhere."""
+    import shutil
+
+    root, _ = plane
+    work = tmp_path / "ws"
+    shutil.copytree(root, work)
+    names = [v.name for v in read_workspace(work).views]
+    for name in names[1:]:
+        toy.cv2.imwrite(str(work / "masks" / f"{name}.png"), np.zeros((96, 128), np.uint8))
+    res, _, _ = _estimate(work, 0, QUICK)
+    assert np.count_nonzero(res.depth) == 0
+
+
+def test_anchors_are_strong_and_mask_valid(plane):
+    root, _ = plane
+    ws = read_workspace(root)
+    cache = FrameCache(ws, root / "masks", torch.device("cpu"), 4)
+    frame = cache.get(ws.views[1], 1)
+    st = _Reference(frame, (3.0, 9.0), torch.device("cpu"))
+    gen = torch.Generator().manual_seed(0)
+    st.weak = torch.rand(st.H * st.W, generator=gen) < 0.5
+    pm = PatchMatch(PRESETS["paper"], "cpu")
+    pm.gen = gen
+    pm._find_anchors(st, 1)
+    anchors = st.anchors[st.weak & st.valid]
+    used = anchors[anchors >= 0]
+    assert len(used) > 0
+    assert bool(st.valid[used].all()) and not bool(st.weak[used].any())
+    assert bool((st.anchors[~st.weak] == -1).all())  # strong pixels have none
+
+
+@pytest.fixture(scope="module")
+def mvs_done(plane, tmp_path_factory):
+    import shutil
+
+    root, gt = plane
+    work = tmp_path_factory.mktemp("mvs") / "ws"
+    shutil.copytree(root, work)
+    PatchMatchBackend(options=QUICK, threads=1).run(work, work / "masks")
+    return work, gt
+
+
+def test_backend_writes_colmap_maps_and_report(mvs_done):
+    work, gt = mvs_done
+    report = json.loads((work / "mvs_report.json").read_text())
+    for key in ("images", "seconds", "points", "peak_rss_mib", "skipped"):
+        assert key in report
+    assert report["images"] == 4 and report["points"] > 0
+    for v in gt["views"]:
+        depth = read_array(depth_map_path(work, v["name"]))
+        assert depth.shape == (96, 128) and np.all(depth[v["occ"]] == 0)
+        res = read_result(work, v["name"], "geometric")
+        assert res.normal.shape == (96, 128, 3)
+        assert (work / "stereo" / "confidence_maps" / f"{v['name']}.geometric.bin").is_file()
+    assert (work / "stereo" / "fusion.cfg").read_text().split() == [v["name"] for v in gt["views"]]
+
+
+def test_rerun_skips_complete_images(mvs_done):
+    work, gt = mvs_done
+    path = depth_map_path(work, gt["views"][0]["name"])
+    before = path.stat().st_mtime_ns
+    run(work, work / "masks", preset="fast")
+    assert path.stat().st_mtime_ns == before
+
+
+def test_corrupt_existing_map_is_named(mvs_done, tmp_path):
+    import shutil
+
+    work, gt = mvs_done
+    copy = tmp_path / "ws"
+    shutil.copytree(work, copy)
+    name = gt["views"][2]["name"]
+    depth_map_path(copy, name, "photometric").write_bytes(b"12&7&1&garbage")
+    depth_map_path(copy, name, "geometric").unlink()
+    with pytest.raises(ColmaskError, match=name):
+        PatchMatchBackend(options=QUICK).run(copy, copy / "masks")
+
+
+def test_no_sparse_points_suggests_depth_range(tmp_path, capsys):
+    toy.build(tmp_path, size=(64, 48), n_views=3, model_points=False)
+    assert main(["mvs", str(tmp_path)]) == 2
+    assert "--depth-range" in capsys.readouterr().err
+
+
+def test_mask_of_wrong_size_is_an_error(tmp_path, capsys):
+    toy.build(tmp_path, size=(64, 48), n_views=3)
+    toy.cv2.imwrite(str(tmp_path / "masks" / "view_01.png.png"), np.full((40, 60), 255, np.uint8))
+    assert main(["mvs", str(tmp_path), "--masks", str(tmp_path / "masks")]) == 2
+    err = capsys.readouterr().err
+    assert "view_01.png.png" in err and "undistorted" in err
+
+
+def test_image_without_source_is_skipped_and_listed(tmp_path):
+    toy.build(tmp_path, size=(64, 48), n_views=3)
+    # a fourth image that observes no sparse point: no source view can be ranked for it
+    images = (tmp_path / "sparse" / "images.txt").read_text()
+    images += "4 1 0 0 0 0 0 6 1 view_00.png\n\n"
+    (tmp_path / "sparse" / "images.txt").write_text(
+        images.replace("view_00.png\n\n", "lonely.png\n\n")
+    )
+    import shutil
+
+    shutil.copy(tmp_path / "images" / "view_00.png", tmp_path / "images" / "lonely.png")
+    options = dataclasses.replace(QUICK, iterations=(1, 1))
+    PatchMatchBackend(options=options, threads=1).run(tmp_path)
+    report = json.loads((tmp_path / "mvs_report.json").read_text())
+    assert [s["name"] for s in report["skipped"]] == ["lonely.png"]
+    assert report["images"] == 3
+    assert not depth_map_path(tmp_path, "lonely.png").exists()
+
+
+def test_unknown_device_and_missing_cuda(tmp_path):
+    with pytest.raises(ColmaskError):
+        PatchMatchBackend(preset="nope")
+    if not torch.cuda.is_available():
+        with pytest.raises(ColmaskError, match="CUDA"):
+            PatchMatchBackend(device="cuda").run(tmp_path)
+
+
+@pytest.mark.gpu
+def test_cuda_matches_cpu(plane):
+    root, _ = plane
+    ws = read_workspace(root)
+    view = ws.views[0]
+    out = {}
+    for device in ("cpu", "cuda"):
+        cache = FrameCache(ws, root / "masks", torch.device(device), 8)
+        sources = [i for i, _ in rank_sources(ws, view, ViewSelectionOptions())[:4]]
+        pm = PatchMatch(QUICK, device)
+        frames = [cache.get(view, s) for s in QUICK.scales]
+        srcs = [[cache.get(ws.views[i], s) for s in QUICK.scales] for i in sources]
+        out[device] = pm.estimate(frames, srcs, depth_range(ws, view), seed=1).depth
+    both = (out["cpu"] > 0) & (out["cuda"] > 0)
+    assert both.mean() > 0.5
+    assert np.median(np.abs(out["cpu"][both] - out["cuda"][both]) / out["cpu"][both]) < 0.02
