@@ -120,96 +120,126 @@ def generate(out: str | os.PathLike, preset: str = "crane-small", seed: int = 0,
         # first keeps frames of an earlier, longer attempt from lingering
         shutil.rmtree(stale, ignore_errors=True)
     world = build_world(options, seed)
-    k, path, site, hook, bank, renderer = (world.k, world.path, world.site, world.hook,
-                                           world.bank, world.renderer)
-    sample_rng, camera_rng = world.sample_rng, world.camera_rng
+    truth = _Truth(world)
+    _render_frames(world, seed, out, truth, desc=f"synth {preset}")
+    truth.write(out / "gt", {"preset": preset, "seed": seed})
+    finish_output(out)
+    return out
+
+
+def _render_frames(world: World, seed: int, out: Path, truth: _Truth, desc: str) -> None:
+    """Write every frame's image, GT mask and depth; let ``truth`` see each frame."""
+    options, path = world.options, world.path
     width, height = options.width, options.height
-
-    border = imaging.camera_mask(width, height, options.border_px, options.border_corner_px)
     vignetting = imaging.vignette(width, height, options.vignetting)
-    gains = imaging.exposure_gains(camera_rng, options.frames, options.exposure_drift)
     sensor = imaging.SensorNoise(np.random.default_rng([seed, 7]), width * height * 3)
-    track_points, track_tri, track_bary = site.mesh.sample(options.track_points, sample_rng,
-                                                           site.on_site)
-    scene_points, scene_tri, scene_bary = site.mesh.sample(options.scene_points, sample_rng,
-                                                           site.on_site)
-    scene_views = np.zeros(len(scene_points), np.int32)
-    track_index, scene_index = SurfaceSamples(track_points), SurfaceSamples(scene_points)
-    top_m = float(site.mesh.vertices[:, 2].max())
-    observations, occluder_points, occluder_colors, records = [], [], [], []
-    names = [frame_name(i) for i in range(options.frames)]
-
-    gt = out / "gt"
-    for i in progress(range(options.frames), desc=f"synth {preset}", total=options.frames):
+    for i in progress(range(options.frames), desc=desc, total=options.frames):
+        name = frame_name(i)
         rig = world.occluders(i)
-        frame = renderer.render(path.rotation[i], path.translation[i], rig)
-        rgb = imaging.develop(frame.radiance, float(gains[i]), vignetting, options.noise_sigma,
-                              sensor.frame())
-        rgb[border] = 0
-        invalid = border | frame.occluder
+        frame = world.renderer.render(path.rotation[i], path.translation[i], rig)
+        rgb = imaging.develop(frame.radiance, float(truth.gains[i]), vignetting,
+                              options.noise_sigma, sensor.frame())
+        rgb[truth.border] = 0
+        invalid = truth.border | frame.occluder
         overlay = None
         if options.timestamp:
             origin = (options.border_px[0] + options.border_corner_px // 2 + 4,
                       height - options.border_px[1] - options.border_corner_px // 2 - 4)
             overlay = imaging.timestamp(rgb, float(path.time_s[i]), origin)
             x0, y0, x1, y1 = overlay
-            invalid[y0:y1, x0:x1] = True
-        write_bytes(out / "images" / names[i], imaging.encode_jpeg(rgb, options.jpeg_quality))
-        write_mask(gt / "masks" / colmap_mask_name(names[i]), ~invalid)
-        write_npy(gt / "depth" / f"{Path(names[i]).stem}.npy", frame.depth)
+            invalid[y0:y1, x0:x1] = True  # the plate hides the scene like any occluder
+        write_bytes(out / "images" / name, imaging.encode_jpeg(rgb, options.jpeg_quality))
+        write_mask(out / "gt" / "masks" / colmap_mask_name(name), ~invalid)
+        write_npy(out / "gt" / "depth" / f"{Path(name).stem}.npy", frame.depth)
+        truth.observe(i, frame, rig, ~invalid, overlay)
 
-        rotation, translation = path.rotation[i], path.translation[i]
-        box = view_box(rotation, translation, k, width, height, top_m)
-        near = track_index.within(box)
-        seen, xy = visible(track_points[near], rotation, translation, k, frame.depth, ~invalid)
-        order = np.argsort(near[seen], kind="stable")  # keypoints in point order, as before
-        observations.append((near[seen][order], xy[order]))
-        near = scene_index.within(box)
-        seen, _ = visible(scene_points[near], rotation, translation, k, frame.depth, ~invalid)
-        scene_views[near[seen]] += 1
-        occ_points, occ_tri, occ_bary = rig.sample(options.occluder_points_per_frame, sample_rng)
-        occluder_points.append(occ_points)
-        occluder_colors.append(_albedo_srgb(bank, rig, occ_tri, occ_bary, 0.01))
-        records.append({
-            "name": names[i], "time_s": float(path.time_s[i]),
+
+class _Truth:
+    """Collects, frame by frame, what the ground-truth files need beyond images and masks:
+    which surface samples each camera sees (for gt/sparse and gt/scene.ply) and samples
+    on the occluders (gt/occluder.ply)."""
+
+    def __init__(self, world: World):
+        self.world = world
+        options, site = world.options, world.site
+        self.border = imaging.camera_mask(options.width, options.height, options.border_px,
+                                          options.border_corner_px)
+        self.gains = imaging.exposure_gains(world.camera_rng, options.frames,
+                                            options.exposure_drift)
+        rng = world.sample_rng
+        self.track = site.mesh.sample(options.track_points, rng, site.on_site)
+        self.scene = site.mesh.sample(options.scene_points, rng, site.on_site)
+        self.track_index = SurfaceSamples(self.track[0])
+        self.scene_index = SurfaceSamples(self.scene[0])
+        self.scene_views = np.zeros(options.scene_points, np.int32)
+        self.top_m = float(site.mesh.vertices[:, 2].max())
+        self.observations, self.occluder_points, self.occluder_colors = [], [], []
+        self.records = []
+
+    def observe(self, i: int, frame, rig: Mesh, valid: np.ndarray, overlay) -> None:
+        world, options = self.world, self.world.options
+        rotation, translation = world.path.rotation[i], world.path.translation[i]
+        box = view_box(rotation, translation, world.k, options.width, options.height,
+                       self.top_m)
+        near = self.track_index.within(box)
+        seen, xy = visible(self.track[0][near], rotation, translation, world.k, frame.depth,
+                           valid)
+        order = np.argsort(near[seen], kind="stable")  # keypoints in point order
+        self.observations.append((near[seen][order], xy[order]))
+        near = self.scene_index.within(box)
+        seen, _ = visible(self.scene[0][near], rotation, translation, world.k, frame.depth,
+                          valid)
+        self.scene_views[near[seen]] += 1
+        points, tri, bary = rig.sample(options.occluder_points_per_frame, world.sample_rng)
+        self.occluder_points.append(points)
+        self.occluder_colors.append(_albedo_srgb(world.bank, rig, tri, bary, 0.01))
+        path = world.path
+        self.records.append({
+            "name": frame_name(i), "time_s": float(path.time_s[i]),
             "slew_deg": float(path.slew_deg[i]), "trolley_m": float(path.trolley_m[i]),
-            "rope_m": float(hook.rope_m[i]), "exposure_gain": float(gains[i]),
-            "occluder_fraction": float(frame.occluder[~border].mean()),
+            "rope_m": float(world.hook.rope_m[i]), "exposure_gain": float(self.gains[i]),
+            "occluder_fraction": float(frame.occluder[~self.border].mean()),
             "overlay_box": list(overlay) if overlay else None,
         })
 
-    footprint = options.camera_height_m / k[0, 0]
-    sparse = write_sparse(
-        gt / "sparse", k, width, height, names, path.rotation, path.translation, track_points,
-        _albedo_srgb(bank, site.mesh, track_tri, track_bary, footprint), observations)
-    keep = scene_views >= 2
-    write_ply(gt / "scene.ply", scene_points[keep],
-              _albedo_srgb(bank, site.mesh, scene_tri[keep], scene_bary[keep], footprint),
-              site.mesh.normals[scene_tri[keep]])
-    write_ply(gt / "occluder.ply", np.concatenate(occluder_points),
-              np.concatenate(occluder_colors))
-    write_mask(gt / CAMERA_MASK, ~border)
-    write_json(gt / "meta.json", {
-        "preset": preset, "seed": seed, "colmask_version": __version__,
-        "frames": options.frames, "width": width, "height": height,
-        "camera": {"model": "PINHOLE", "params": [k[0, 0], k[1, 1], k[0, 2], k[1, 2]],
-                   "K": k, "hfov_deg": options.hfov_deg},
-        "units": {"length": "m", "angle": "deg", "time": "s",
-                  "depth": "z-depth along the optical axis in m, scene only (no occluders), "
-                           "0 = no surface"},
-        "world": "z up, ground plane z = 0, crane slewing axis through the origin",
-        "poses": "gt/sparse holds cam_from_world (COLMAP convention) of every frame",
-        "masks": "gt/masks/<name>.jpg.png: 0 = occluder, frame border or timestamp overlay, "
-                 "255 = valid; gt/camera_mask.png: 0 = frame border only",
-        "scene_ply": {"points": int(keep.sum()), "min_views": 2,
-                      "note": "area-uniform surface samples seen unoccluded in >= 2 frames"},
-        "occluder_ply": {"points_per_frame": options.occluder_points_per_frame,
-                         "note": "frame i's samples are rows i*n .. (i+1)*n - 1, world coords"},
-        "sparse": sparse,
-        "weak_boundaries": [[b, b + 1] for b in boundary_frames(options)],
-        "scene_extent_m": list(site.extent),
-        "images": records,
-        "options": asdict(options),
-    })
-    finish_output(out)
-    return out
+    def write(self, gt: Path, header: dict) -> None:
+        world, options, k = self.world, self.world.options, self.world.k
+        mesh, bank = world.site.mesh, world.bank
+        footprint = options.camera_height_m / k[0, 0]
+        names = [frame_name(i) for i in range(options.frames)]
+        points, tri, bary = self.track
+        sparse = write_sparse(
+            gt / "sparse", k, options.width, options.height, names, world.path.rotation,
+            world.path.translation, points, _albedo_srgb(bank, mesh, tri, bary, footprint),
+            self.observations)
+        points, tri, bary = self.scene
+        keep = self.scene_views >= 2
+        write_ply(gt / "scene.ply", points[keep],
+                  _albedo_srgb(bank, mesh, tri[keep], bary[keep], footprint),
+                  mesh.normals[tri[keep]])
+        write_ply(gt / "occluder.ply", np.concatenate(self.occluder_points),
+                  np.concatenate(self.occluder_colors))
+        write_mask(gt / CAMERA_MASK, ~self.border)
+        write_json(gt / "meta.json", {
+            **header, "colmask_version": __version__,
+            "frames": options.frames, "width": options.width, "height": options.height,
+            "camera": {"model": "PINHOLE", "params": [k[0, 0], k[1, 1], k[0, 2], k[1, 2]],
+                       "K": k, "hfov_deg": options.hfov_deg},
+            "units": {"length": "m", "angle": "deg", "time": "s",
+                      "depth": "z-depth along the optical axis in m, scene only (no "
+                               "occluders), 0 = no surface"},
+            "world": "z up, ground plane z = 0, crane slewing axis through the origin",
+            "poses": "gt/sparse holds cam_from_world (COLMAP convention) of every frame",
+            "masks": "gt/masks/<name>.jpg.png: 0 = occluder, frame border or timestamp "
+                     "overlay, 255 = valid; gt/camera_mask.png: 0 = frame border only",
+            "scene_ply": {"points": int(keep.sum()), "min_views": 2,
+                          "note": "area-uniform surface samples seen unoccluded in >= 2 frames"},
+            "occluder_ply": {"points_per_frame": options.occluder_points_per_frame,
+                             "note": "frame i's samples are rows i*n .. (i+1)*n - 1, world "
+                                     "coordinates"},
+            "sparse": sparse,
+            "weak_boundaries": [[b, b + 1] for b in boundary_frames(options)],
+            "scene_extent_m": list(world.site.extent),
+            "images": self.records,
+            "options": asdict(options),
+        })
