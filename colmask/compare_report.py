@@ -182,6 +182,7 @@ def build(
         if clouds and scene is not None and scene.is_file() and _has_dense_evaluation(notes):
             tables["dense"] = _rows(clouds, lambda c: ct.dense_row(c, gt, tolerances), notes,
                                     "dense")
+            ct.add_floaters_removed(tables["dense"])
         if clouds:
             notes.guard("cloud figures", lambda: _cloud_figures(
                 report, clouds, scene, gt, _viewer(ref_model), figs["clouds"]))
@@ -229,7 +230,9 @@ def render_markdown(images, gt, statuses, tables, figs, notes, alignment, n_imag
         if not rows and not pictures:
             continue
         lines += ["", f"## {TITLES[name]}", ""]
-        if rows:
+        if rows and name == "dense":
+            lines.append(ct.dense_markdown(rows))
+        elif rows:
             lines.append(ct.to_markdown(rows, columns_of(name, rows)))
         if name in ("dense", "clouds") and alignment:
             lines += ["", alignment[0].upper() + alignment[1:] + "."]

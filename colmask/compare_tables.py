@@ -218,26 +218,60 @@ def dense_row(cloud: Path, gt: Path, tolerances: tuple[float, ...] | None) -> di
     return flatten_dense(evaluate(cloud, gt / "scene.ply", **kwargs))
 
 
+#: the dense table's columns after the per-tolerance ones
+DENSE_COUNTS = [("points", "Points"), ("median_distance_m", "Median distance (m)"),
+                ("occluder_floaters", "Occluder floaters"),
+                ("floaters_removed", "Floaters removed vs no mask"),
+                ("far_points", "Far points")]
+PER_TOLERANCE = ("accuracy", "completeness", "f1")
+
+
 def flatten_dense(result: dict[str, Any]) -> dict[str, Any]:
-    """``colmask eval dense`` result -> one flat row: ``accuracy@t``, ``completeness@t``,
-    ``f1@t`` per tolerance t, then the scalar counts (points, floaters)."""
+    """A :func:`colmask.evaluation.dense.evaluate` result -> one flat row:
+    ``accuracy@t``, ``completeness@t``, ``f1@t`` per tolerance t (m), then ``DENSE_COUNTS``."""
     row: dict[str, Any] = {}
-    for entry in result.get("per_tolerance", result.get("tolerances", [])):
-        if not isinstance(entry, dict):
-            continue
-        t = f"{entry['tolerance']:g}"
-        for key in ("accuracy", "completeness", "f1"):
-            row[f"{key}@{t}"] = entry.get(key, entry.get(key.upper()))
-    for key, value in result.items():
-        if isinstance(value, int | float) and not isinstance(value, bool):
-            row[key] = value
+    for entry in result["per_tolerance"]:
+        for key in PER_TOLERANCE:
+            row[f"{key}@{entry['tolerance']:g}"] = entry[key]
+    row.update({k: result[k] for k, _ in DENSE_COUNTS if k in result})
     return row
 
 
+def add_floaters_removed(rows: list[dict[str, Any]], baselines=("no mask", "none")) -> None:
+    """``floaters_removed`` = 1 - floaters / the no-mask method's floaters, in place.
+
+    The baseline is the first of ``baselines`` among the rows; nothing is added
+    without one, or when it has no floaters to remove.
+    """
+    by_label = {row["method"]: row for row in rows}
+    base = next((by_label[b] for b in baselines if b in by_label), None)
+    if base is None or not base.get("occluder_floaters"):
+        return
+    for row in rows:
+        if row.get("occluder_floaters") is not None:
+            row["floaters_removed"] = 1 - row["occluder_floaters"] / base["occluder_floaters"]
+
+
+def _tolerances(rows: list[dict[str, Any]]) -> list[str]:
+    return list(dict.fromkeys(k.split("@")[1] for row in rows for k in row if "@" in k))
+
+
 def dense_columns(rows: list[dict[str, Any]]) -> list[tuple[str, str]]:
-    """Columns of the dense table: every key the rows have, in first-seen order."""
-    keys = list(dict.fromkeys(k for row in rows for k in row if k != "method"))
-    return [(k, k.replace("_", " ")) for k in keys]
+    """Columns of the dense table: accuracy, completeness, F1 per tolerance, then the counts."""
+    per_tol = [(f"{key}@{t}", f"{key} @ {t} m") for t in _tolerances(rows) for key in PER_TOLERANCE]
+    return per_tol + DENSE_COUNTS
+
+
+def dense_markdown(rows: list[dict[str, Any]]) -> str:
+    """The dense table with one ``accuracy / completeness / F1`` cell per tolerance."""
+    def cell(row: dict, t: str) -> str | None:
+        values = [row.get(f"{key}@{t}") for key in PER_TOLERANCE]
+        return None if None in values else " / ".join(f"{v:.3f}" for v in values)
+
+    merged = [{"method": r["method"], **{f"@{t}": cell(r, t) for t in _tolerances(rows)},
+               **{k: r.get(k) for k, _ in DENSE_COUNTS}} for r in rows]
+    columns = [(f"@{t}", f"Acc. / compl. / F1 @ {t} m") for t in _tolerances(rows)]
+    return to_markdown(merged, columns + DENSE_COUNTS)
 
 
 # ---------------------------------------------------------------- rendering

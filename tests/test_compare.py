@@ -507,6 +507,36 @@ def test_clouds_from_different_sfm_frames_meet_in_the_gt_frame(tmp_path, images,
     np.testing.assert_array_equal(sheet[22:, :half], sheet[22:, half:])  # the same picture
 
 
+def test_dense_table_counts_floaters_against_the_no_mask_run(tmp_path, images, gt):
+    pytest.importorskip("colmask.evaluation.dense", reason="needs colmask eval dense")
+    rng = np.random.default_rng(4)
+    scene = np.column_stack([rng.uniform(-1, 2, (3000, 2)), np.zeros(3000)])
+    hook = np.array([0.5, 0.5, -2.0]) + rng.normal(0, 0.02, (200, 3))
+    _write_ply(gt / "scene.ply", scene)
+    _write_ply(gt / "occluder.ply", hook)
+    report, statuses = tmp_path / "report", []
+    for label, cloud in (("none", np.vstack([scene, hook[:40]])), ("geo", scene[::2])):
+        work = _method_folder(report / "methods" / label, RunOptions(), occluder=_gt_occluder(),
+                              centres=CENTRES * 2.0)  # another gauge again
+        _write_ply(work / "cloud.ply", cloud * 2.0)
+        statuses.append({"label": label, "slug": label, "work": f"methods/{label}",
+                         "status": "ok", "reason": None,
+                         "options": compare._as_json(RunOptions())})
+    out = compare_report.build(images, report, statuses, gt=gt, ablation=None,
+                               tolerances=(0.01, 0.05, 0.5))
+    rows = {r["method"]: r for r in out["tables"]["dense"]["rows"]}
+    assert rows["none"]["occluder_floaters"] == 40 and rows["geo"]["occluder_floaters"] == 0
+    assert rows["geo"]["floaters_removed"] == 1.0 and rows["none"]["floaters_removed"] == 0.0
+    assert rows["geo"]["accuracy@0.05"] == 1.0
+    assert rows["none"]["accuracy@0.05"] == pytest.approx(3000 / 3040)
+    assert rows["geo"]["completeness@0.01"] < rows["none"]["completeness@0.01"] == 1.0
+    text = (report / "report.md").read_text()
+    assert "Acc. / compl. / F1 @ 0.05 m" in text
+    geo_line = next(line for line in text.splitlines() if line.startswith("| geo | 1.000 / "))
+    assert "| 0 | 1.0000 |" in geo_line  # no floaters, all removed
+    assert "clouds_local.png" not in text  # no meta.json: no hook position to crop around
+
+
 # ---------------------------------------------------------------- command line
 
 
