@@ -54,6 +54,10 @@ def read_points(path: str | Path) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise ColmaskError(f"point cloud not found: {path}")
+    with open(path, "rb") as fh:
+        head = fh.read(2048)
+    if b"element vertex 0\n" in head or b"element vertex 0\r\n" in head:
+        return np.zeros((0, 3))  # Open3D refuses an empty cloud
     cloud = o3d.io.read_point_cloud(str(path))
     xyz = np.asarray(cloud.points, np.float64)
     if len(xyz) == 0 and path.stat().st_size > 200:

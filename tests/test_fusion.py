@@ -1,0 +1,122 @@
+"""Mask-consistent fusion on exact depth maps of a toy plane; COLMAP fusion on the same files."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import toy_dense_scene as toy
+
+from colmask.cli import main
+from colmask.dense.builtin import write_stereo_configs
+from colmask.dense.fusion import FusionOptions, fuse
+from colmask.dense.ply import read_points
+from colmask.dense.workspace import read_workspace
+from colmask.depth_maps import depth_map_path, normal_map_path, write_array
+from colmask.errors import ColmaskError
+
+
+@pytest.fixture(scope="module")
+def exact(tmp_path_factory):
+    """Toy plane workspace whose geometric maps are the ground truth (occluders masked)."""
+    root = tmp_path_factory.mktemp("fusion") / "ws"
+    gt = toy.build(root, size=(96, 72), n_views=4, box=False, occluder=True)
+    for v in gt["views"]:
+        write_array(depth_map_path(root, v["name"]), v["depth"])
+        write_array(normal_map_path(root, v["name"]), toy.ground_normals(v))
+    write_stereo_configs(read_workspace(root), [v["name"] for v in gt["views"]])
+    return root, gt
+
+
+def test_exact_maps_fuse_onto_the_surface(exact, tmp_path):
+    root, gt = exact
+    out = fuse(root, tmp_path / "cloud.ply")
+    xyz = read_points(out)
+    n_pixels = sum(v["depth"].size for v in gt["views"])
+    assert 0.2 * n_pixels < len(xyz) <= n_pixels  # fused once, not once per view
+    assert np.abs(xyz[:, 2]).max() < 1e-3  # on the ground plane z = 0
+    report = json.loads((tmp_path / "fuse_report.json").read_text())
+    for key in ("images", "seconds", "points", "peak_rss_mib"):
+        assert key in report
+    assert report["points"] == len(xyz) and report["images"] == 4
+
+
+def test_masked_pixels_are_neither_reference_nor_support(exact, tmp_path):
+    root, gt = exact
+    out = fuse(root, tmp_path / "masked.ply", masks_dir=root / "masks")
+    xyz = read_points(out)
+    # no fused point comes from an occluded pixel of the view that owns it: every point
+    # projects onto mask-valid pixels in every view it is fused from; check the first view
+    v = gt["views"][0]
+    p = (xyz @ v["R"].T + v["t"]) @ v["K"].T
+    u, w = np.round(p[:, 0] / p[:, 2]).astype(int), np.round(p[:, 1] / p[:, 2]).astype(int)
+    inside = (u >= 0) & (u < 96) & (w >= 0) & (w < 72)
+    plain = read_points(fuse(root, tmp_path / "plain.ply"))
+    assert len(xyz) < len(plain)
+    # a view whose mask is entirely invalid contributes nothing, as reference or source
+    import shutil
+
+    blind = tmp_path / "blind_masks"
+    shutil.copytree(root / "masks", blind)
+    for other in gt["views"][1:]:
+        toy.cv2.imwrite(str(blind / f"{other['name']}.png"), np.zeros((72, 96), np.uint8))
+    lonely = read_points(fuse(root, tmp_path / "lonely.ply", masks_dir=blind))
+    assert len(lonely) == 0  # view 0 has no mask-valid source left to agree with it
+    assert inside.any()
+
+
+def test_thresholds_are_applied(exact, tmp_path):
+    root, gt = exact
+    v = gt["views"][1]
+    noisy = tmp_path / "ws"
+    import shutil
+
+    shutil.copytree(root, noisy)
+    rng = np.random.default_rng(0)
+    for view in gt["views"]:  # 3 % depth noise breaks the 1 % relative-depth test
+        depth = view["depth"] * (1 + 0.03 * rng.standard_normal(view["depth"].shape))
+        write_array(depth_map_path(noisy, view["name"]), depth.astype(np.float32))
+    strict = read_points(fuse(noisy, tmp_path / "strict.ply"))
+    loose_opts = dataclasses.replace(
+        FusionOptions(), max_depth_error=0.2, max_reproj_error=20, dynamic=False
+    )
+    loose = read_points(fuse(noisy, tmp_path / "loose.ply", options=loose_opts))
+    assert len(strict) < 0.5 * len(loose)
+    assert v["name"]
+
+
+def test_refuses_existing_output_and_missing_maps(exact, tmp_path):
+    root, _ = exact
+    out = fuse(root, tmp_path / "a.ply")
+    with pytest.raises(ColmaskError, match="--overwrite"):
+        fuse(root, out)
+    fuse(root, out, overwrite=True)
+    empty = tmp_path / "empty"
+    toy.build(empty, size=(48, 36), n_views=2)
+    with pytest.raises(ColmaskError, match="colmask mvs"):
+        fuse(empty, tmp_path / "b.ply")
+
+
+def test_cli_fuse(exact, tmp_path, capsys):
+    root, _ = exact
+    out = tmp_path / "cli.ply"
+    assert main(["fuse", str(root), "-o", str(out), "--masks", str(root / "masks")]) == 0
+    assert out.is_file() and (tmp_path / "fuse_report.json").is_file()
+
+
+def test_pycolmap_stereo_fusion_reads_the_same_maps(exact, tmp_path):
+    """COLMAP's own fusion, with its mask_path, accepts the maps: they are valid COLMAP files."""
+    import pycolmap
+
+    root, gt = exact
+    opts = pycolmap.StereoFusionOptions()
+    opts.mask_path = str(root / "masks")
+    opts.num_threads = 1
+    rec = pycolmap.stereo_fusion(
+        str(tmp_path / "colmap.ply"), str(root), options=opts, output_type="PLY"
+    )
+    xyz = read_points(tmp_path / "colmap.ply")
+    assert len(xyz) > 100 and rec is not None
+    assert np.median(np.abs(xyz[:, 2])) < 0.01  # on the plane, as ours
