@@ -30,7 +30,7 @@ from pathlib import Path
 from colmask import plugins, synth
 from colmask.errors import ColmaskError
 from colmask.evaluation.sparse import evaluate
-from colmask.files import write_json
+from colmask.files import is_incomplete, write_json
 from colmask.sparse import PRESETS, reconstruct
 from colmask.two_view_graph import plot_boundaries
 
@@ -56,11 +56,14 @@ def mask_sources(scene_dir: Path, out: Path, wanted: list[str]) -> dict[str, Pat
     return sources
 
 
-def run_one(scene_dir: Path, work: Path, masks: Path | None, preset: str) -> dict:
-    try:
-        reconstruct(scene_dir / "images", work, masks=masks, preset=preset, overwrite=True)
-    except ColmaskError as exc:
-        print(f"  {exc}", file=sys.stderr)  # a failed SfM still wrote its report
+def run_one(scene_dir: Path, work: Path, masks: Path | None, preset: str,
+            reuse: bool = False) -> dict:
+    finished = (work / "sfm_report.json").is_file() and not is_incomplete(work)
+    if not (reuse and finished):
+        try:
+            reconstruct(scene_dir / "images", work, masks=masks, preset=preset, overwrite=True)
+        except ColmaskError as exc:
+            print(f"  {exc}", file=sys.stderr)  # a failed SfM still wrote its report
     report = json.loads((work / "sfm_report.json").read_text())
     row = {k: report[k] for k in ("input_images", "registered_images", "points3D",
                                   "mean_track_length", "mean_reprojection_error_px",
@@ -135,6 +138,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--presets", default="paper,fast")
     parser.add_argument("--masks", default="gt,colmask", help="mask sources besides no mask")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--reuse", action="store_true",
+                        help="read finished runs already in OUT instead of repeating them "
+                        "(their times then come from another run)")
     args = parser.parse_args(argv)
     os.environ.setdefault("COLMASK_PROGRESS", "0")
     out = args.out
@@ -153,7 +159,8 @@ def main(argv: list[str] | None = None) -> int:
             # no-mask first, then each mask source, back to back on the same machine state
             for label, masks in [("none", None), *sources.items()]:
                 print(f"{scene} {preset} masks={label} ...", file=sys.stderr)
-                row = run_one(scene_dir, out / "runs" / scene / preset / label, masks, preset)
+                row = run_one(scene_dir, out / "runs" / scene / preset / label, masks, preset,
+                              reuse=args.reuse)
                 row.update(scene=scene, preset=preset, masks=label)
                 graphs[f"{label} masks" if label != "none" else "without mask"] = row.pop("_graph")
                 rows.append(row)
