@@ -218,7 +218,8 @@ def apply_masks(
     Keypoints in masked pixels go with their descriptors and matches, the rest
     are renumbered, and geometric verification runs again on the copy. Writes
     ``<out>.report.json`` beside it. Note: verification goes through pycolmap
-    4.x, which upgrades the copy's schema (rigs, frames); COLMAP >= 3.12 reads it.
+    4.x, which adds its tables (rigs, frames) to the copy; COLMAP 3.8 still reads it
+    (integration/test_colmap_cli.py).
     """
     database, out = Path(database), Path(out)
     if not database.is_file():
