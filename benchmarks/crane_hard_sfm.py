@@ -121,8 +121,19 @@ def evaluate(seq: Path, meta: dict, models: dict) -> dict:
         r_true = true_by_name[n].cam_from_world().rotation.matrix()
         cos = (np.trace(r_est @ r_true.T) - 1) / 2
         rotation_error.append(np.degrees(np.arccos(np.clip(cos, -1, 1))))
+    # consecutive-frame relative rotations need no alignment: they separate a model that
+    # is bent (each camera tilted) from one that is merely placed wrongly
+    relative = []
+    for a, b in zip(names[:-1], names[1:], strict=True):
+        r_est = (est[b].cam_from_world().rotation.matrix()
+                 @ est[a].cam_from_world().rotation.matrix().T)
+        r_true = (true_by_name[b].cam_from_world().rotation.matrix()
+                  @ true_by_name[a].cam_from_world().rotation.matrix().T)
+        cos = (np.trace(r_est @ r_true.T) - 1) / 2
+        relative.append(np.degrees(np.arccos(np.clip(cos, -1, 1))))
     return {
         "frames": n_frames,
+        "relative_rotation_error_median_deg": float(np.median(relative)) if relative else 0.0,
         "models": len(models),
         "model_sizes": sorted((m.num_reg_images() for m in models.values()), reverse=True),
         "registered": len(names),
@@ -178,7 +189,8 @@ def main() -> None:
         results[condition] = run_sfm(seq, args.work / condition, masks, args.threads)
         print(condition, json.dumps(results[condition]), flush=True)
     print(f"\n{'condition':10} {'registered':>12} {'models':>7} {'pos med/max %':>15} "
-          f"{'rot med/max deg':>16} {'pts':>6} {'on occl.':>8}  boundary edges (inliers)")
+          f"{'rot med/max deg':>16} {'rel rot':>8} {'pts':>6} {'on occl.':>8}  "
+          "boundary edges (inliers)")
     for condition, r in results.items():
         edges = ", ".join(f"{e['verified_edges']} ({e['inliers']})" for e in r["edges"])
         if not r.get("registered"):
@@ -187,7 +199,8 @@ def main() -> None:
         print(f"{condition:10} {r['registered']:>5}/{r['frames']:<6} {r['models']:>7} "
               f"{r['position_error_median_pct']:>6.2f}/{r['position_error_max_pct']:<7.2f} "
               f"{r['rotation_error_median_deg']:>7.2f}/{r['rotation_error_max_deg']:<7.2f} "
-              f"{r['points3D']:>6} {r['points_on_occluder']:>8}  {edges}")
+              f"{r['relative_rotation_error_median_deg']:>8.3f} {r['points3D']:>6} "
+              f"{r['points_on_occluder']:>8}  {edges}")
     print(f"load average {os.getloadavg()[0]:.1f}")
     if args.json:
         args.json.write_text(json.dumps(results, indent=2) + "\n")
