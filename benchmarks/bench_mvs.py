@@ -1,0 +1,148 @@
+"""Dense-stage benchmark: quality in the paper's Table 5 layout and speed per image.
+
+    python benchmarks/bench_mvs.py -o /tmp/bench_mvs --scene crane-easy --frames 20 \
+        --presets fast --conditions none dense
+
+Every condition gets its own undistorted workspace of the synthetic sequence,
+built from the *true* model (gt/sparse), and its own ``colmask mvs`` /
+``colmask fuse`` / ``colmask eval dense`` subprocess, so that each peak RSS
+is that run's alone. Masks are the ground-truth masks. With true poses the
+sparse stage is fixed, so "sparse-stage mask only" equals "no mask" and
+"full" equals "dense-stage mask only" here: the sparse stage's own effect is
+measured by benchmarks/bench_sfm.py. The load average is recorded beside
+every timing, because the machine may be shared.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+CONDITIONS = {"none": "No mask", "dense": "Dense-stage mask only"}
+
+
+def workspace(seq: Path, out: Path) -> Path:
+    import pycolmap
+
+    if not (out / "sparse").is_dir():
+        pycolmap.undistort_images(str(out), str(seq / "gt" / "sparse"), str(seq / "images"))
+    return out
+
+
+def colmask(*args: str) -> float:
+    start = time.perf_counter()
+    env = dict(os.environ, COLMASK_PROGRESS="0")
+    subprocess.run([sys.executable, "-m", "colmask", *args], check=True, env=env)
+    return time.perf_counter() - start
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("-o", "--out", type=Path, required=True)
+    parser.add_argument("--scene", default="crane-easy")
+    parser.add_argument("--frames", type=int, help="frames of the sequence (default: preset's)")
+    parser.add_argument("--size", help="WxH, default: the preset's")
+    parser.add_argument("--presets", nargs="+", default=["fast"])
+    parser.add_argument("--conditions", nargs="+", default=list(CONDITIONS), choices=CONDITIONS)
+    parser.add_argument("--threads", default="1", help="torch CPU threads for colmask mvs")
+    parser.add_argument("--no-quality", action="store_true", help="speed only: skip fuse/eval")
+    args = parser.parse_args()
+
+    from colmask.synth import generate
+
+    size = tuple(int(v) for v in args.size.split("x")) if args.size else None
+    tag = f"{args.scene}-{args.frames or 'all'}-{args.size or 'native'}"
+    seq = args.out / tag / "sequence"
+    if not (seq / "gt" / "meta.json").is_file():
+        generate(seq, preset=args.scene, seed=0, frames=args.frames, size=size, overwrite=True)
+    results = []
+    for preset in args.presets:
+        for cond in args.conditions:
+            ws = args.out / tag / f"{preset}-{cond}"
+            if ws.exists():
+                shutil.rmtree(ws)
+            workspace(seq, ws)
+            masks = ["--masks", str(seq / "gt" / "masks")] if cond == "dense" else []
+            load0 = os.getloadavg()[0]
+            cpu0 = os.times()
+            mvs_s = colmask("mvs", str(ws), "--preset", preset, "--threads", args.threads, *masks)
+            cpu1 = os.times()
+            mvs = json.loads((ws / "mvs_report.json").read_text())
+            row = {
+                "scene": args.scene,
+                "size": mvs["size"],
+                "images": mvs["images"],
+                "preset": preset,
+                "condition": CONDITIONS[cond],
+                "mvs_wall_s": round(mvs_s, 1),
+                "mvs_cpu_s": round(
+                    cpu1.children_user
+                    + cpu1.children_system
+                    - cpu0.children_user
+                    - cpu0.children_system,
+                    1,
+                ),
+                "mvs_s_per_image": round(mvs_s / mvs["images"], 2),
+                "mvs_cpu_s_per_image": None,
+                "mvs_peak_rss_mib": mvs["peak_rss_mib"],
+                "depth_points": mvs["points"],
+                "load_avg_start": round(load0, 2),
+                "load_avg_end": round(os.getloadavg()[0], 2),
+            }
+            row["mvs_cpu_s_per_image"] = round(row["mvs_cpu_s"] / mvs["images"], 2)
+            if not args.no_quality:
+                cloud = ws / "fused.ply"
+                fmasks = masks
+                row["fuse_wall_s"] = round(colmask("fuse", str(ws), "-o", str(cloud), *fmasks), 1)
+                fuse = json.loads((ws / "fuse_report.json").read_text())
+                row["fused_points"] = fuse["points"]
+                row["fuse_peak_rss_mib"] = fuse["peak_rss_mib"]
+                colmask(
+                    "eval",
+                    "dense",
+                    str(cloud),
+                    str(seq / "gt" / "scene.ply"),
+                    "--occluder",
+                    str(seq / "gt" / "occluder.ply"),
+                    "--json",
+                    str(ws / "eval_dense.json"),
+                )
+                ev = json.loads((ws / "eval_dense.json").read_text())
+                mid = str(ev["middle_tolerance"])
+                row.update(
+                    middle_tolerance_m=ev["middle_tolerance"],
+                    accuracy=round(ev["accuracy"][mid], 4),
+                    completeness=round(ev["completeness"][mid], 4),
+                    f1=round(ev["f1"][mid], 4),
+                    f1_all={k: round(v, 4) for k, v in ev["f1"].items()},
+                    occluder_floaters=ev["occluder_floaters"],
+                    far_points=ev["far_points"],
+                )
+            results.append(row)
+            print(json.dumps(row), flush=True)
+    (args.out / tag / "results.json").write_text(json.dumps(results, indent=2) + "\n")
+    print(
+        "\n| preset | condition | images | s/image (wall) | CPU s/image | peak RSS MiB | "
+        "points | acc | comp | F1 | occluder floaters | far points | load |"
+    )
+    print("|" + " --- |" * 13)
+    for r in results:
+        print(
+            f"| {r['preset']} | {r['condition']} | {r['images']} | {r['mvs_s_per_image']} | "
+            f"{r['mvs_cpu_s_per_image']} | {r['mvs_peak_rss_mib']} | "
+            f"{r.get('fused_points', '-')} | "
+            f"{r.get('accuracy', '-')} | {r.get('completeness', '-')} | {r.get('f1', '-')} | "
+            f"{r.get('occluder_floaters', '-')} | {r.get('far_points', '-')} | "
+            f"{r['load_avg_start']}-{r['load_avg_end']} |"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
