@@ -31,7 +31,7 @@ TITLES = {
     "sparse": "Sparse reconstruction (Table 3; pose errors after Sim(3) alignment to GT)",
     "graph": "Two-view graph (Table 4)",
     "dense": "Dense cloud against ground truth (accuracy, completeness, F1 per tolerance in m; "
-             "occluder floaters)",
+             "occluder floaters; clouds aligned to GT by their cameras)",
     "clouds": "Fused clouds from one viewpoint and crop",
     "runtime": "Runtime and resources (Table 7; total includes the front end)",
 }
@@ -234,7 +234,7 @@ def render_markdown(images, gt, statuses, tables, figs, notes, alignment, n_imag
             lines.append(ct.dense_markdown(rows))
         elif rows:
             lines.append(ct.to_markdown(rows, columns_of(name, rows)))
-        if name in ("dense", "clouds") and alignment:
+        if name == "clouds" and alignment:
             lines += ["", alignment[0].upper() + alignment[1:] + "."]
         for src, alt in pictures:
             lines += ["", markdown.image(src, alt)]
