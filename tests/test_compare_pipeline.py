@@ -9,7 +9,8 @@ import pytest
 from colmask import plugins
 from colmask.cli import main
 
-pytestmark = pytest.mark.slow
+# every method is a full `colmask run`: the module's first test also builds the comparison
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(3600)]
 
 
 @pytest.fixture(scope="module")
