@@ -54,12 +54,13 @@ class SiftMatcher(Matcher):
         max_features: int = 4096,  # SIFT keypoints kept per image (COLMAP's default is 8192)
         ratio: float = 0.85,  # Lowe's ratio d1/d2 above which a match is dropped
         mutual: bool = True,  # keep only mutual nearest neighbours
+        contrast_threshold: float = 0.01,  # SIFT DoG contrast (OpenCV 0.04): low-contrast ground
         cache: int = 4,  # images whose features are kept (a sequence reuses each twice)
     ) -> None:
         if not 0.0 < ratio <= 1.0:
             raise ValueError(f"ratio must be in (0, 1], got {ratio}")
         self.max_size, self.ratio, self.mutual = max_size, ratio, mutual
-        self._sift = cv2.SIFT_create(nfeatures=max_features)
+        self._sift = cv2.SIFT_create(nfeatures=max_features, contrastThreshold=contrast_threshold)
         self._cache: OrderedDict[tuple, tuple[np.ndarray, np.ndarray | None]] = OrderedDict()
         self._cache_size = cache
 

@@ -60,6 +60,7 @@ class PromptOptions:
     max_cells: int = 5  # cells kept per image, highest score first (Table A1)
     max_prompts: int = 5  # prompts per image (Table A1)
     stationary_cue: bool = False  # second cue: stationary matches under large motion (ours)
+    prefer_moving_scene: bool = True  # a still dominant set with a moving rest: rest = scene
     stationary_fraction: float = 0.25  # "stationary": moves < this share of predicted motion
     min_dominant_motion: float = 8.0  # px of predicted motion below which the cue is silent
 
@@ -108,7 +109,8 @@ class ImagePrompts:
     points: [P x 2] float32 (x, y) px prompt points; scores: [P] float32 cell scores;
     outliers: [K x 2] float32 raw outlier locations in this image (both pairs);
     outlier_weights: [K] float32 w_k; info: per-pair statistics and warnings;
-    pairs: the pair geometry behind it (not serialised).
+    pairs: the pair geometry behind it (not serialised);
+    candidates: every cell that passed the vote tests, beyond the ``max_cells`` kept.
     """
 
     index: int
@@ -118,6 +120,8 @@ class ImagePrompts:
     outlier_weights: np.ndarray
     info: dict[str, Any] = field(default_factory=dict)
     pairs: list[PairGeometry] = field(default_factory=list, repr=False)
+    #: [C x 2] float32 every candidate cell's centroid (no grid: every outlier), not serialised
+    candidates: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.float32))
 
     def to_json(self) -> dict[str, Any]:
         """A ``prompts.json`` entry: prompts, scores and statistics, rounded for size."""
@@ -220,6 +224,27 @@ def analyse_pair(
     e = symmetric_epipolar_distance(F, p0, p1)
     inlier = e <= options.ransac_threshold
     ratio = float(inlier.mean())
+    motion = np.linalg.norm(p1 - p0, axis=1)
+    swapped = False
+    if options.prefer_moving_scene and np.median(motion[inlier]) < options.min_dominant_motion:
+        # the best-supported motion is no motion: a large, well-textured occluder riding
+        # with the camera can outvote a low-contrast scene. If the rest moves coherently,
+        # that is the scene (a camera for SfM moves), and the still set is the anomaly.
+        rest = ~inlier
+        if rest.sum() >= options.min_matches:
+            F2, _ = cv2.findFundamentalMat(
+                p0[rest], p1[rest], cv2.USAC_MAGSAC, options.ransac_threshold,
+                options.ransac_confidence, options.ransac_iterations,
+            )
+            if F2 is not None and F2.shape == (3, 3):
+                e2 = symmetric_epipolar_distance(F2, p0, p1)
+                inlier2 = (e2 <= options.ransac_threshold) & rest
+                if (inlier2.sum() >= options.min_matches
+                        and np.median(motion[inlier2]) >= options.min_dominant_motion):
+                    swapped = True
+                    # the pair is explained by the scene motion plus the still occluder
+                    ratio = float((inlier2 | inlier).mean())
+                    F, e, inlier = F2, np.where(inlier2, e2, np.maximum(e2, e)), inlier2
     weight = np.where(inlier, 0.0, (1.0 - alpha) + np.minimum(e / options.eta, 1.0))
     H = None
     stationary = np.zeros(m, bool)
@@ -228,7 +253,6 @@ def analyse_pair(
     if options.stationary_cue and H is not None:
         predicted = cv2.perspectiveTransform(p0[None].astype(np.float64), H)[0]
         predicted_motion = np.linalg.norm(predicted - p0, axis=1)
-        motion = np.linalg.norm(p1 - p0, axis=1)
         stationary = (predicted_motion >= options.min_dominant_motion) & (
             motion < options.stationary_fraction * predicted_motion
         )
@@ -238,23 +262,19 @@ def analyse_pair(
         status="ok" if ratio >= options.min_inlier_ratio else "low_inlier_ratio",
         inliers=int(inlier.sum()), inlier_ratio=round(ratio, 4),
         outliers=int((weight > 0).sum()), stationary=int((stationary & inlier).sum()),
-        median_motion_px=round(float(np.median(np.linalg.norm(p1 - p0, axis=1))), 2),
+        median_motion_px=round(float(np.median(motion)), 2), scene_swapped=swapped,
     )
     return PairAnalysis(pair, p0, p1, inlier, weight.astype(np.float32), F, H, stats)
 
 
-def aggregate(
+def candidate_cells(
     outliers: np.ndarray, weights: np.ndarray, matched: np.ndarray, options: PromptOptions
 ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
-    """Grid aggregation: prompt points [P x 2], scores [P] and cell statistics.
+    """Every grid cell that passes the vote tests: centroids [C x 2], scores [C], statistics.
 
     outliers: [K x 2] px; weights: [K]; matched: [M x 2] every accepted match in
-    the image (the denominator of the vote ratio). Without ``grid`` every
-    outlier is a prompt (scores = weights).
+    the image (the denominator of the vote ratio). Sorted by score, highest first.
     """
-    if not options.grid:
-        order = np.argsort(-weights, kind="stable")
-        return outliers[order].astype(np.float32), weights[order].astype(np.float32), {}
     if len(outliers) == 0:
         return np.zeros((0, 2), np.float32), np.zeros(0, np.float32), {"candidate_cells": 0}
     s = options.cell_size
@@ -268,17 +288,32 @@ def aggregate(
     in_cell = np.array([lookup.get(tuple(k), 0) for k in keys.tolist()], np.float64)
     vote_ratio = votes / np.maximum(in_cell, votes)
     candidate = (votes >= options.min_votes) & (vote_ratio >= options.min_vote_ratio)
-    ranked = [g for g in np.argsort(-score, kind="stable") if candidate[g]][: options.max_cells]
-    points, scores = [], []
-    for g in ranked[: options.max_prompts]:
-        members = inverse == g
-        w = weights[members]
-        points.append((outliers[members] * w[:, None]).sum(0) / max(w.sum(), 1e-12))
-        scores.append(score[g])
-    stats = {"candidate_cells": int(candidate.sum()), "nonempty_cells": len(keys)}
+    ranked = [g for g in np.argsort(-score, kind="stable") if candidate[g]]
+    wsum = np.bincount(inverse, weights=weights, minlength=len(keys))
+    cx = np.bincount(inverse, weights=weights * outliers[:, 0], minlength=len(keys))
+    cy = np.bincount(inverse, weights=weights * outliers[:, 1], minlength=len(keys))
+    centroids = np.column_stack([cx, cy]) / np.maximum(wsum, 1e-12)[:, None]
+    stats = {"candidate_cells": len(ranked), "nonempty_cells": len(keys)}
     return (
-        np.array(points, np.float32).reshape(-1, 2), np.array(scores, np.float32), stats,
+        centroids[ranked].astype(np.float32).reshape(-1, 2),
+        score[ranked].astype(np.float32), stats,
     )
+
+
+def aggregate(
+    outliers: np.ndarray, weights: np.ndarray, matched: np.ndarray, options: PromptOptions
+) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+    """Prompt points [P x 2] px, scores [P] and cell statistics of one image.
+
+    With ``grid``: the weighted centroids of the ``max_cells`` best candidate
+    cells, at most ``max_prompts``. Without: every outlier (scores = weights).
+    """
+    if not options.grid:
+        order = np.argsort(-weights, kind="stable")
+        return outliers[order].astype(np.float32), weights[order].astype(np.float32), {}
+    points, scores, stats = candidate_cells(outliers, weights, matched, options)
+    keep = min(options.max_cells, options.max_prompts)
+    return points[:keep], scores[:keep], stats
 
 
 def sequence_prompts(
@@ -328,10 +363,14 @@ def _image_prompts(i: int, analyses: list[PairAnalysis], options: PromptOptions)
     outlier_weights = np.concatenate(weights) if weights else np.zeros(0, np.float32)
     all_matched = np.concatenate(matched) if matched else np.zeros((0, 2), np.float32)
     points, scores, cell_stats = aggregate(outliers, outlier_weights, all_matched, options)
+    if options.grid:
+        candidates = candidate_cells(outliers, outlier_weights, all_matched, options)[0]
+    else:
+        candidates = points
     info = {"pairs": [a.stats for a in analyses], **cell_stats, "warnings": warnings}
     return ImagePrompts(
         i, points, scores, outliers.astype(np.float32), outlier_weights.astype(np.float32),
-        info, [a.view(i) for a in analyses],
+        info, [a.view(i) for a in analyses], candidates,
     )
 
 

@@ -2,9 +2,11 @@
 
 from colmask.hookspecs import hookimpl
 from colmask.segmenters.basic import FolderSegmenter, NoneSegmenter
+from colmask.segmenters.geometry import GeometrySegmenter
 
 
 @hookimpl
 def register_segmenters(register):
     register(NoneSegmenter)
     register(FolderSegmenter)
+    register(GeometrySegmenter)

@@ -1,0 +1,163 @@
+"""Dense geometric anomaly maps for the ``geometry`` segmenter.
+
+The sparse prompts say *where* the dominant geometry is violated; this module
+says *which pixels* violate it. Dense optical flow (OpenCV DIS) from an image
+to each neighbour is tested against the pair's dominant geometry:
+
+- epipolar term: the symmetric epipolar distance of (x, x + flow(x)) under F,
+  ramped from ``epipolar_low`` to ``epipolar_high`` times the RANSAC threshold;
+- stationary term (the second cue): the pixel moves less than
+  ``stationary_fraction`` of the motion the dominant homography predicts
+  there, where that prediction is at least ``min_dominant_motion`` px.
+
+All maps are [h x w] float32 in [0, 1] at the working resolution.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+
+def to_work(matrix: np.ndarray, scale: float, kind: str) -> np.ndarray:
+    """A full-resolution F or H as the same map between working-resolution pixels.
+
+    Pixel centres sit at integers, so full px x_f and work px x_w relate by
+    x_w + 0.5 = scale * (x_f + 0.5).
+    """
+    s = np.array([[scale, 0, 0.5 * scale - 0.5], [0, scale, 0.5 * scale - 0.5], [0, 0, 1]])
+    s_inv = np.linalg.inv(s)
+    if kind == "F":  # x_f'^T F x_f = x_w'^T (S^-T F S^-1) x_w
+        return s_inv.T @ matrix @ s_inv
+    return s @ matrix @ s_inv
+
+
+class FlowField:
+    """DIS optical flow between working-resolution grayscale frames, [h x w x 2] float32 px."""
+
+    def __init__(self, preset: int = cv2.DISOPTICAL_FLOW_PRESET_MEDIUM) -> None:
+        self._dis = cv2.DISOpticalFlow_create(preset)
+
+    def __call__(self, gray0: np.ndarray, gray1: np.ndarray) -> np.ndarray:
+        return self._dis.calc(gray0, gray1, None)
+
+
+def _grid(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+    return xs, ys
+
+
+def epipolar_map(flow: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Symmetric epipolar distance of every pixel's flow under F (work px): [h x w] float32."""
+    h, w = flow.shape[:2]
+    xs, ys = _grid(h, w)
+    x1, y1 = xs + flow[..., 0], ys + flow[..., 1]
+    # lines in image 1: F x0; lines in image 0: F^T x1
+    a1 = F[0, 0] * xs + F[0, 1] * ys + F[0, 2]
+    b1 = F[1, 0] * xs + F[1, 1] * ys + F[1, 2]
+    c1 = F[2, 0] * xs + F[2, 1] * ys + F[2, 2]
+    algebraic = np.abs(a1 * x1 + b1 * y1 + c1)
+    a0 = F[0, 0] * x1 + F[1, 0] * y1 + F[2, 0]
+    b0 = F[0, 1] * x1 + F[1, 1] * y1 + F[2, 1]
+    d1 = algebraic / np.maximum(np.hypot(a1, b1), 1e-12)
+    d0 = algebraic / np.maximum(np.hypot(a0, b0), 1e-12)
+    return np.sqrt(d0 * d0 + d1 * d1).astype(np.float32)
+
+
+def stationary_map(
+    flow: np.ndarray, H: np.ndarray, fraction: float, min_motion: float
+) -> np.ndarray:
+    """Soft "stays still while the scene moves" score, [h x w] float32 in [0, 1]."""
+    h, w = flow.shape[:2]
+    xs, ys = _grid(h, w)
+    den = H[2, 0] * xs + H[2, 1] * ys + H[2, 2]
+    den = np.where(np.abs(den) < 1e-9, 1e-9, den)
+    px = (H[0, 0] * xs + H[0, 1] * ys + H[0, 2]) / den - xs
+    py = (H[1, 0] * xs + H[1, 1] * ys + H[1, 2]) / den - ys
+    predicted = np.hypot(px, py)
+    moved = np.hypot(flow[..., 0], flow[..., 1])
+    score = 1.0 - moved / np.maximum(fraction * predicted, 1e-6)
+    return np.where(predicted >= min_motion, np.clip(score, 0.0, 1.0), 0.0).astype(np.float32)
+
+
+def epipolar_term(
+    image: np.ndarray, other: np.ndarray, flow: np.ndarray, F: np.ndarray,
+    threshold: float, low: float, high: float, contrast: float,
+) -> np.ndarray:
+    """Epipolar violation of the dense flow, [h x w] float32 in [0, 1] (work px).
+
+    Ramped from ``low`` to ``high`` x ``threshold``, and counted only where the flow
+    is photometrically right (its colour residual is under ``contrast``): flow that
+    does not match, at occlusions or outside the other frame, proves nothing.
+    """
+    h, w = flow.shape[:2]
+    e = epipolar_map(flow, F)
+    score = np.clip((e - low * threshold) / max((high - low) * threshold, 1e-6), 0.0, 1.0)
+    xs, ys = _grid(h, w)
+    mx, my = xs + flow[..., 0], ys + flow[..., 1]
+    warped = cv2.remap(other, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    residual = cv2.blur(
+        np.abs(image.astype(np.float32) - warped.astype(np.float32)).sum(2), (5, 5)
+    )
+    inside = (mx >= 0) & (mx <= w - 1) & (my >= 0) & (my <= h - 1)
+    return np.where(inside & (residual < contrast), score, 0.0).astype(np.float32)
+
+
+_SUM = np.ones((1, 3), np.float32)  # cv2.transform kernel: sum of the three channels
+
+
+def _residual(a: np.ndarray, b: np.ndarray, box: int) -> np.ndarray:
+    """Box-filtered RGB-sum absolute difference, [h x w] float32 (OpenCV: multi-threaded)."""
+    blurred = cv2.blur(cv2.absdiff(a, b), (box, box))
+    return cv2.transform(blurred.astype(np.float32), _SUM)
+
+
+def _envelope_residual(a: np.ndarray, b: np.ndarray, box: int, slack: int) -> np.ndarray:
+    """Box-filtered RGB-sum distance of ``a`` to the local range of ``b`` (``slack`` px).
+
+    Per channel, a value inside [min, max] of b over the (2 slack + 1)^2
+    neighbourhood costs nothing, and outside it the distance to that range: the
+    residual of "a is b, give or take a ``slack`` px shift", at the cost of two
+    morphology passes instead of one residual per shift.
+    """
+    if slack <= 0:
+        return _residual(a, b, box)
+    kernel = np.ones((2 * slack + 1, 2 * slack + 1), np.uint8)
+    high = cv2.dilate(b, kernel)
+    low = cv2.erode(b, kernel)
+    over = cv2.subtract(a, high)  # saturating: 0 where a <= high
+    under = cv2.subtract(low, a)
+    blurred = cv2.blur(cv2.add(over, under), (box, box))
+    return cv2.transform(blurred.astype(np.float32), _SUM)
+
+
+def stillness_map(
+    image: np.ndarray, other: np.ndarray, H: np.ndarray, box: int, contrast: float, slack: int,
+    other_valid: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Photometric two-hypothesis test of "this pixel did not move", and where it is defined.
+
+    image, other: [h x w x 3] uint8 working-size frames; H: this -> other, work px.
+    Compares the local (``box`` px) colour residual of the zero-motion hypothesis,
+    r0 = |I(x) - I'(x)|, with that of the dominant motion, rH = |I(x) - I'(H x)|,
+    both with a tolerance of ``slack`` px (a swaying hook; parallax, periodic texture).
+    A pixel that rides with the camera fits the first far better; flat areas fit
+    both and score 0, so texture-free ground never looks still. Returns the score
+    clip((rH - r0) / contrast, 0, 1), 0 where H x falls outside ``other`` or its
+    invalid pixels (``other_valid`` False: its black frame border), and the
+    [h x w] bool map where it falls inside.
+    """
+    h, w = image.shape[:2]
+    gain = float(image.mean()) / max(float(other.mean()), 1e-3)  # exposure drift
+    b = cv2.convertScaleAbs(other, alpha=gain) if abs(gain - 1.0) > 0.01 else other
+    warped = cv2.warpPerspective(b, H, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+    valid = np.ones((h, w), np.uint8) if other_valid is None else other_valid.astype(np.uint8)
+    inside = cv2.warpPerspective(
+        valid, H, (w, h),
+        flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP, borderValue=0,
+    ) > 0
+    r0 = _envelope_residual(image, b, box, slack)
+    rh = _envelope_residual(image, warped, box, slack)
+    score = np.clip((rh - r0) * (1.0 / contrast), 0.0, 1.0)
+    score[~inside] = 0.0
+    return score.astype(np.float32), inside

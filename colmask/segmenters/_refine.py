@@ -1,0 +1,94 @@
+"""Region growing, selection and clean-up for the ``geometry`` segmenter.
+
+Working-resolution maps: ``anomaly`` [h x w] float32 in [0, 1], masks [h x w] bool.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+
+def hysteresis(score: np.ndarray, high: float, low: float) -> np.ndarray:
+    """Pixels above ``low`` that are 8-connected to a pixel above ``high``.
+
+    A cable in front of a background of its own colour scores weakly along most
+    of its length and strongly where something contrasting passes behind it.
+    """
+    weak = score > low
+    n, labels = cv2.connectedComponents(weak.astype(np.uint8), connectivity=8)
+    keep = np.zeros(n, bool)
+    keep[np.unique(labels[score > high])] = True
+    keep[0] = False
+    return keep[labels]
+
+
+def supported_regions(
+    candidate: np.ndarray, outliers: np.ndarray, radius: float, min_votes: int
+) -> np.ndarray:
+    """The parts of ``candidate`` whose region holds at least ``min_votes`` outliers.
+
+    outliers: [K x 2] float (x, y) work px. A region is a connected component of
+    ``candidate`` grown by ``radius`` px, so the pieces of one occluder (a cable
+    broken where its background matches it) vote together, and features on an
+    occluder's edge count for it. This is the grid's vote test applied to a
+    whole region instead of a cell.
+    """
+    if not candidate.any() or len(outliers) == 0:
+        return np.zeros_like(candidate)
+    h, w = candidate.shape
+    r = max(1, int(round(radius)))
+    grown = cv2.dilate(candidate.astype(np.uint8), np.ones((2 * r + 1,) * 2, np.uint8))
+    n, labels = cv2.connectedComponents(grown, connectivity=8)
+    xy = np.round(outliers).astype(int)
+    ok = (xy[:, 0] >= 0) & (xy[:, 0] < w) & (xy[:, 1] >= 0) & (xy[:, 1] < h)
+    votes = np.bincount(labels[xy[ok, 1], xy[ok, 0]], minlength=n)
+    keep = votes >= min_votes
+    keep[0] = False
+    return candidate & keep[labels]
+
+
+def close(mask: np.ndarray, diameter: int) -> np.ndarray:
+    """Morphological closing with an elliptical kernel (joins a cable's two edges)."""
+    if diameter <= 1 or not mask.any():
+        return mask
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (diameter, diameter))
+    return cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_CLOSE, kernel).astype(bool)
+
+
+def dark_border(image: np.ndarray, threshold: int = 10, grow: int = 3) -> np.ndarray:
+    """This frame's black frame border (max(R, G, B) <= ``threshold``, boundary-connected),
+    grown by ``grow`` px: it never moves, so the stillness test would call it an occluder."""
+    dark = (image.max(axis=2) <= threshold).astype(np.uint8)
+    n, labels = cv2.connectedComponents(dark, connectivity=8)
+    edge = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
+    keep = np.zeros(n, bool)
+    keep[edge] = True
+    keep[0] = False
+    border = keep[labels]
+    if grow > 0 and border.any():
+        border = cv2.dilate(border.astype(np.uint8), np.ones((2 * grow + 1,) * 2, np.uint8)) > 0
+    return border
+
+
+def near_edge(border: np.ndarray, margin: float) -> np.ndarray:
+    """[h x w] bool: pixels within ``margin`` px of the image edge or of the frame border."""
+    valid = np.pad((~border).astype(np.uint8), 1, constant_values=0)
+    dist = cv2.distanceTransform(valid, cv2.DIST_L2, 3)[1:-1, 1:-1]
+    return dist <= margin
+
+
+def fill_holes(mask: np.ndarray, max_area: float) -> np.ndarray:
+    """Fill background holes up to ``max_area`` px enclosed by the mask.
+
+    An occluder's flat interior (a label's plain backing) gives no stillness or
+    flow evidence; its outline does.
+    """
+    if max_area <= 0 or not mask.any():
+        return mask
+    n, labels, stats, _ = cv2.connectedComponentsWithStats((~mask).astype(np.uint8), connectivity=4)
+    small = stats[:, cv2.CC_STAT_AREA] <= max_area
+    edge = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
+    small[edge] = False
+    small[0] = False  # label 0 is the mask itself
+    return mask | small[labels]

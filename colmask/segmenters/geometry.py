@@ -1,0 +1,333 @@
+"""The default ``geometry`` segmenter: geometric anomalies -> occluder masks, no learned weights.
+
+Per image (sequence order, as a stream with a lag of ``still_offsets`` frames):
+
+1. sparse prompts (``colmask.prompts``): matches of both temporal pairs, the
+   dominant epipolar geometry F and homography H, weighted outliers, grid
+   cells and prompt points (recorded in ``prompts.json``);
+2. flow cue (``_anomaly.epipolar_term``): DIS optical flow to each neighbour,
+   tested against that pair's F; the minimum over the two pairs, since an
+   occluder violates both and flow failures at the frame edge hit one;
+3. stillness cue, the second cue (``_anomaly.stillness_map``): for frames up
+   to ``still_offsets`` away, does "this pixel did not move" explain the
+   colours better than the scene's motion H? Robustly combined over the
+   comparisons, after a first pass has removed the pixels whose scene point
+   is hidden behind the occluder in the other frame;
+4. regions (``_refine``): hysteresis on max(flow, stillness), a small closing,
+   the frame border removed, and only regions that hold at least
+   ``min_votes`` sparse outliers kept (the grid's vote test on whole regions;
+   no-grid: one outlier is enough); enclosed flat holes are filled;
+5. frames whose pairs all failed take the nearest earlier (else later) mask:
+   occluders that hang from the camera rig stay put in the image.
+
+Output is the raw occluder mask at full resolution; border, clean-up and
+screening are the caller's (``colmask.masks``). Every fallback is counted in
+``info["warnings"]`` and in :meth:`GeometrySegmenter.report`.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Iterator
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import cv2
+import numpy as np
+
+from colmask import plugins
+from colmask.errors import ColmaskError
+from colmask.images import ImageSequence
+from colmask.interfaces import Segmentation, Segmenter
+from colmask.prompts import PRESETS as PROMPT_PRESETS
+from colmask.prompts import ImagePrompts, PromptOptions, scaled, sequence_prompts
+from colmask.segmenters import _anomaly, _refine
+
+
+@dataclass(frozen=True, kw_only=True)
+class GeometryOptions:
+    """The dense stage. Lengths in working-resolution px unless said otherwise."""
+
+    prompts: PromptOptions = field(default_factory=PromptOptions)  # sparse stage (Table A1)
+    work_size: int = 640  # px, longest side at which flow and segmentation run
+    flow_preset: str = "medium"  # DIS preset: ultrafast, fast or medium
+    flow_cue: bool = True  # dense epipolar test of the optical flow (moving occluders)
+    epipolar_low: float = 1.0  # x RANSAC threshold: epipolar term starts rising here ...
+    epipolar_high: float = 3.0  # ... and saturates here
+    flow_contrast: float = 45.0  # RGB-sum residual above which a pixel's flow is not trusted
+    stationary_cue: bool = True  # second cue: photometric stillness test (docs/masks.md)
+    still_offsets: int = 4  # frames either side compared with the zero-motion hypothesis
+    still_box: int = 3  # px, residual window of the stillness test
+    still_slack: int = 4  # px, occluder sway between compared frames that still counts as still
+    still_contrast: float = 25.0  # RGB-sum residual gap that makes a pixel fully "still"
+    anomaly_threshold: float = 0.35  # combined anomaly above which a pixel seeds a region ...
+    grow_threshold: float = 0.12  # ... which grows over connected pixels above this
+    blur_sigma: float = 1.0  # px, smoothing of the anomaly map before thresholding
+    closing: int = 5  # px, closing diameter that bridges small gaps
+    max_hole: float = 0.01  # fraction of the image: enclosed holes up to this are filled
+    edge_margin: float = 0.02  # fraction of the width: no flow evidence this close to the edge
+    support: bool = True  # keep only regions holding enough sparse outliers (the grid's test)
+    support_radius: float = 1.0  # x grid cell: an outlier this close counts for a region
+    propagate: bool = True  # frames without geometry take the nearest mask
+
+
+_FLOW_PRESETS = {
+    "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
+    "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
+    "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM,
+}
+
+PRESETS: dict[str, GeometryOptions] = {
+    "paper": GeometryOptions(prompts=replace(PROMPT_PRESETS["paper"], stationary_cue=True)),
+    "fast": GeometryOptions(prompts=PROMPT_PRESETS["fast"], work_size=480, flow_preset="fast"),
+}
+
+
+class GeometrySegmenter(Segmenter):
+    """Weight-free occluder masks from multi-view geometric anomalies (the default)."""
+
+    name = "geometry"
+    description = "geometric anomaly prompts, dense flow and stillness tests (no weights)"
+
+    def __init__(
+        self,
+        *,
+        preset: str = "paper",
+        matcher: str = "sift",
+        grid: bool | None = None,
+        stationary_cue: bool | None = None,
+        work_size: int | None = None,
+    ) -> None:
+        if preset not in PRESETS:
+            raise ColmaskError(f"unknown geometry preset {preset!r}; valid: {', '.join(PRESETS)}")
+        options = PRESETS[preset]
+        if grid is not None:
+            options = replace(options, prompts=replace(options.prompts, grid=bool(grid)))
+        if stationary_cue is not None:
+            cue = bool(stationary_cue)
+            options = replace(
+                options, stationary_cue=cue,
+                prompts=replace(options.prompts, stationary_cue=cue),
+            )
+        if work_size is not None:
+            options = replace(options, work_size=int(work_size))
+        if options.flow_preset not in _FLOW_PRESETS:
+            raise ColmaskError(f"unknown flow preset {options.flow_preset!r}")
+        self.options = options
+        self.matcher = plugins.get("matcher", matcher)()
+        self.warnings: Counter[str] = Counter()
+        self.pairs: Counter[str] = Counter()
+
+    # --- the stream ------------------------------------------------------------------------
+
+    def segment(self, sequence: ImageSequence) -> Iterator[Segmentation]:
+        o = self.options
+        width, height = sequence.size
+        self._full = (height, width)
+        self._scale = min(1.0, o.work_size / max(width, height))
+        self._work = (max(1, round(width * self._scale)), max(1, round(height * self._scale)))
+        self._flow = _anomaly.FlowField(_FLOW_PRESETS[o.flow_preset])
+        self._prompt_options = scaled(o.prompts, width)
+        self._sequence = sequence
+        self._images: dict[int, np.ndarray] = {}  # working-size RGB frames
+        self._borders: dict[int, np.ndarray] = {}
+        self._step: dict[int, np.ndarray | None] = {}  # H_{k -> k+1}, work px
+        lag = max(o.still_offsets, 1) if o.stationary_cue else 1
+        pending: list[ImagePrompts] = []
+        waiting: list[Segmentation] = []  # frames before the first usable mask
+        last: np.ndarray | None = None
+        stream = sequence_prompts(sequence, self.matcher, o.prompts)
+        for prompts in _chain(stream, None):
+            if prompts is not None:
+                self._record(prompts)
+                pending.append(prompts)
+            # frame c is ready once every step H up to c + lag is known (or the stream ended)
+            while pending and (prompts is None or prompts.index >= pending[0].index + lag - 1):
+                current = pending.pop(0)
+                result = self._segment_one(current)
+                if result.info.get("geometry") is False and o.propagate:
+                    if last is None:
+                        waiting.append(result)
+                        continue
+                    result.occluder = last.copy()
+                    self._warn(result, "mask_propagated")
+                else:
+                    last = result.occluder
+                for early in waiting:  # the first usable mask, given to the frames before it
+                    early.occluder = last.copy()
+                    self._warn(early, "mask_propagated")
+                    yield early
+                waiting = []
+                yield result
+                for k in [k for k in self._images if k < current.index - lag]:
+                    del self._images[k]
+                    self._borders.pop(k, None)
+        for early in waiting:  # no frame had geometry: empty occluders (border-only)
+            self._warn(early, "no_mask_found")
+            yield early
+
+    def _record(self, prompts: ImagePrompts) -> None:
+        for pair in prompts.pairs:
+            self.pairs[pair_status(prompts, pair.other)] += pair.other > prompts.index
+            if pair.other == prompts.index + 1:
+                H = pair.H_this_to_other if pair.ok else None
+                self._step[prompts.index] = (
+                    None if H is None else _anomaly.to_work(H, self._scale, "H")
+                )
+        for key in prompts.info.get("warnings", []):
+            self.warnings[key.split(": ")[-1]] += 1
+
+    def _image(self, k: int) -> np.ndarray:
+        if k not in self._images:
+            image = self._sequence.read(k)
+            if (image.shape[1], image.shape[0]) != self._work:
+                image = cv2.resize(image, self._work, interpolation=cv2.INTER_AREA)
+            self._images[k] = image
+        return self._images[k]
+
+    def _border(self, k: int) -> np.ndarray:
+        """Frame k's black frame border at working size, grown a little (cached)."""
+        if k not in self._borders:
+            self._borders[k] = _refine.dark_border(self._image(k))
+        return self._borders[k]
+
+    def _homography(self, c: int, k: int) -> np.ndarray | None:
+        """H from frame c to frame k (work px), composed from the adjacent steps."""
+        H = np.eye(3)
+        for j in range(c, k) if k > c else range(c - 1, k - 1, -1):
+            step = self._step.get(j)
+            if step is None:
+                return None
+            H = (step if k > c else np.linalg.inv(step)) @ H
+        return H
+
+    def _stillness(self, c: int, image: np.ndarray) -> list[np.ndarray]:
+        """The combined stillness score of frame c ([h x w] float32), or [] without motion.
+
+        Two passes: a first estimate of the still region, then every comparison
+        again with the pixels whose scene point is hidden behind that region in
+        the other frame left out: they mismatch under the dominant motion because
+        of the occlusion, and would draw a ghost of the occluder beside it.
+        """
+        o, po = self.options, self._prompt_options
+        n = len(self._sequence)
+        scores, defined, homographies = [], [], []
+        for k in range(max(0, c - o.still_offsets), min(n, c + o.still_offsets + 1)):
+            H = None if k == c else self._homography(c, k)
+            if H is None or _motion(H, self._work) < po.min_dominant_motion * self._scale:
+                continue  # a camera that did not move cannot tell still from scene
+            score, inside = _anomaly.stillness_map(
+                image, self._image(k), H, o.still_box, o.still_contrast, o.still_slack,
+                other_valid=~self._border(k),
+            )
+            scores.append(score)
+            defined.append(inside)
+            homographies.append(H)
+        if not scores:
+            return []
+        # the first pass only marks the still region: a plain mean over defined maps will do
+        count = np.maximum(np.sum(defined, axis=0), 1)
+        first = np.sum([np.where(d, m, 0) for m, d in zip(scores, defined, strict=True)], 0) / count
+        hidden = (first > o.anomaly_threshold).astype(np.uint8)
+        if hidden.any():
+            h, w = hidden.shape
+            for j, H in enumerate(homographies):
+                behind = cv2.warpPerspective(
+                    hidden, H, (w, h), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP
+                ) > 0
+                defined[j] = defined[j] & ~behind
+        return [_robust_top(scores, defined)]
+
+    def _warn(self, result: Segmentation, key: str) -> None:
+        result.info.setdefault("warnings", []).append(key)
+        self.warnings[key] += 1
+
+    def _segment_one(self, prompts: ImagePrompts) -> Segmentation:
+        o, po, c = self.options, self._prompt_options, prompts.index
+        image = self._image(c)
+        gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+        epi = []
+        for pair in prompts.pairs if o.flow_cue else []:
+            if not pair.ok or pair.F_this_to_other is None:
+                continue
+            other = self._image(pair.other)
+            flow = self._flow(gray, cv2.cvtColor(other, cv2.COLOR_RGB2GRAY))
+            F = _anomaly.to_work(pair.F_this_to_other, self._scale, "F")
+            epi.append(_anomaly.epipolar_term(
+                image, other, flow, F, po.ransac_threshold * self._scale,
+                o.epipolar_low, o.epipolar_high, o.flow_contrast,
+            ))
+        still = self._stillness(c, image) if o.stationary_cue else []
+        geometry = any(p.ok for p in prompts.pairs)
+        info: dict[str, Any] = {"geometry": geometry, "maps": len(epi) + len(still)}
+        info["warnings"] = list(prompts.info.get("warnings", []))
+        result = Segmentation(c, np.zeros(self._full, bool), prompts.points,
+                              {**prompts.to_json(), **info})
+        if not geometry or (not epi and not still):
+            return result
+        # an occluder violates both pairs; flow failures (pixels leaving the view,
+        # occlusions) mostly hit one: the minimum keeps the first and drops the second
+        anomaly = np.min(epi, axis=0) if epi else np.zeros(gray.shape, np.float32)
+        if epi and o.edge_margin > 0:  # flow at the frame edge has no support on one side
+            anomaly[_refine.near_edge(self._border(c), o.edge_margin * self._work[0])] = 0.0
+        if still:
+            anomaly = np.maximum(anomaly, still[0])
+        self._last_maps = (epi, still)  # for inspection (benchmarks, figures)
+        if o.blur_sigma > 0:
+            anomaly = cv2.GaussianBlur(anomaly, (0, 0), o.blur_sigma)
+        candidate = _refine.hysteresis(anomaly, o.anomaly_threshold, o.grow_threshold)
+        candidate = _refine.close(candidate, o.closing)
+        candidate &= ~self._border(c)
+        votes = po.min_votes if po.grid else 1
+        radius = max(2.0, o.support_radius * po.cell_size * self._scale)
+        if o.support:
+            candidate = _refine.supported_regions(
+                candidate, prompts.outliers * self._scale, radius, votes
+            )
+        mask = _refine.fill_holes(candidate, o.max_hole * candidate.size)
+        result.occluder = cv2.resize(
+            mask.astype(np.uint8), self._full[::-1], interpolation=cv2.INTER_NEAREST
+        ).astype(bool)
+        result.info["raw_candidate_ratio"] = round(float(candidate.mean()), 5)
+        return result
+
+    def report(self) -> dict[str, Any]:
+        return {"warnings": dict(self.warnings), "pairs": dict(self.pairs)}
+
+
+def _robust_top(maps: list[np.ndarray], defined: list[np.ndarray]) -> np.ndarray:
+    """Per pixel, over the maps defined there: the mean of the upper half after the largest.
+
+    A still occluder scores in most comparisons, whatever lies behind it; a single
+    high score is more often an artefact of one frame (its overlay, its edge).
+    Pixels defined in no map score 0.
+    """
+    stack = np.where(np.stack(defined), np.stack(maps), -1.0)
+    stack = -np.sort(-stack, axis=0)  # descending; undefined (-1) last
+    count = (stack >= 0).sum(0)
+    start = (count >= 3).astype(np.int64)  # drop the largest when there are three or more
+    take = np.maximum(1, (count - start + 1) // 2)
+    csum = np.concatenate([np.zeros((1, *stack.shape[1:])), np.cumsum(np.maximum(stack, 0), 0)])
+    rows = np.indices(count.shape)
+    total = csum[start + take, rows[0], rows[1]] - csum[start, rows[0], rows[1]]
+    return np.where(count > 0, total / take, 0.0).astype(np.float32)
+
+
+def _chain(iterable, sentinel):
+    """``iterable`` followed by one ``sentinel`` (marks the end of the stream)."""
+    yield from iterable
+    yield sentinel
+
+
+def _motion(H: np.ndarray, size: tuple[int, int]) -> float:
+    """Median displacement px of the image corners and centre under H."""
+    w, h = size
+    pts = np.float64([[[0, 0], [w - 1, 0], [0, h - 1], [w - 1, h - 1], [w / 2, h / 2]]])
+    return float(np.median(np.linalg.norm(cv2.perspectiveTransform(pts, H)[0] - pts[0], axis=1)))
+
+
+def pair_status(prompts: ImagePrompts, other: int) -> str:
+    for stats in prompts.info.get("pairs", []):
+        if other in stats["pair"]:
+            return stats["status"]
+    return "unknown"

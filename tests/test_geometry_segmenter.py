@@ -1,0 +1,111 @@
+"""The weight-free ``geometry`` segmenter on scenes with a known occluder, and its bad input."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from colmask import plugins
+from colmask.evaluation.masks import confusion, evaluate
+from colmask.images import list_images
+from colmask.segmenters.geometry import GeometrySegmenter
+
+H, W = 240, 320
+PATCH = (90, 150, 130, 200)  # y0, y1, x0, x1
+
+
+def texture(h: int, w: int, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    img = np.zeros((h, w), np.float32)
+    for sigma in (1.5, 4.0, 10.0):
+        img += cv2.GaussianBlur(rng.standard_normal((h, w)).astype(np.float32), (0, 0), sigma)
+    img = (img - img.min()) / (img.max() - img.min()) * 255
+    return np.dstack([img, 255 - img, np.roll(img, 17, axis=1)]).astype(np.uint8)
+
+
+def write_sequence(folder, n: int, occluder_dy: float = 0.0, parallax: float = 1.5):
+    """A camera translating along x over a curved textured surface, and a textured
+    occluder patch that stays still (``occluder_dy`` = 0) or moves down; masks [H x W].
+
+    ``parallax`` px/frame: the stillness test assumes the scene moves like its
+    homography within a few px; the flow test needs parallax for a well-posed F.
+    """
+    base, occ = texture(H, W + 600, 1), texture(80, 90, 3)[..., ::-1]
+    ys, xs = np.mgrid[0:H, 0:W].astype(np.float32)
+    disparity = 10.0 + parallax * np.sin(xs / 37.0) * np.cos(ys / 29.0)
+    folder.mkdir(parents=True, exist_ok=True)
+    masks = []
+    for t in range(n):
+        img = cv2.remap(base, xs + t * disparity, ys, cv2.INTER_LINEAR)
+        y0, y1, x0, x1 = PATCH
+        dy = round(occluder_dy * t)
+        img[y0 + dy:y1 + dy, x0:x1] = occ[: y1 - y0, : x1 - x0]
+        mask = np.zeros((H, W), bool)
+        mask[y0 + dy:y1 + dy, x0:x1] = True
+        cv2.imwrite(str(folder / f"f{t:02d}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+        masks.append(mask)
+    return list_images(folder), masks
+
+
+def iou(result, mask) -> float:
+    return confusion(result.occluder, mask).metrics()["IoU"]
+
+
+def test_registered_as_the_default_name():
+    assert plugins.get("segmenter", "geometry") is GeometrySegmenter
+
+
+def test_still_occluder_found_only_with_the_second_cue(tmp_path):
+    sequence, masks = write_sequence(tmp_path / "images", 8)
+    results = list(GeometrySegmenter().segment(sequence))
+    assert [r.index for r in results] == list(range(8))
+    assert all(r.occluder.shape == (H, W) and r.occluder.dtype == bool for r in results)
+    assert np.mean([iou(r, masks[r.index]) for r in results]) > 0.7
+    plain = list(GeometrySegmenter(stationary_cue=False).segment(sequence))
+    # the pure-translation blind spot: still patch and scene agree with one F
+    assert np.mean([iou(r, masks[r.index]) for r in plain]) < 0.2
+
+
+def test_moving_occluder_found_by_the_flow_cue(tmp_path):
+    sequence, masks = write_sequence(tmp_path / "images", 5, occluder_dy=8.0, parallax=6.0)
+    results = list(GeometrySegmenter(stationary_cue=False).segment(sequence))
+    assert np.mean([iou(r, masks[r.index]) for r in results[1:-1]]) > 0.5
+
+
+def test_one_image_gets_an_empty_mask_and_a_warning(tmp_path):
+    sequence, _ = write_sequence(tmp_path / "images", 1)
+    seg = GeometrySegmenter()
+    (result,) = seg.segment(sequence)
+    assert not result.occluder.any() and result.occluder.shape == (H, W)
+    assert "no_pairs" in result.info["warnings"]
+    assert seg.report()["warnings"]["no_mask_found"] == 1
+
+
+def test_featureless_frames_still_get_masks(tmp_path):
+    folder = tmp_path / "flat"
+    folder.mkdir()
+    for t in range(3):
+        cv2.imwrite(str(folder / f"f{t}.png"), np.full((H, W, 3), 100 + t, np.uint8))
+    seg = GeometrySegmenter()
+    results = list(seg.segment(list_images(folder)))
+    assert [r.index for r in results] == [0, 1, 2]
+    assert not any(r.occluder.any() for r in results)
+    assert seg.report()["warnings"]["few_matches"] >= 2
+
+
+def test_unknown_preset_names_the_valid_ones():
+    from colmask.errors import ColmaskError
+
+    with pytest.raises(ColmaskError, match="paper"):
+        GeometrySegmenter(preset="nope")
+
+
+@pytest.mark.slow
+def test_crane_small_through_the_masks_stage(crane_small, tmp_path):
+    from colmask.masks import generate
+
+    out = generate(crane_small / "images", tmp_path / "masks", segmenter="geometry")
+    metrics = evaluate(out, crane_small / "gt" / "masks")
+    assert metrics["n_images"] == len(list((crane_small / "images").iterdir()))
+    assert metrics["mIoU"] > 0.5 and metrics["mRecall"] > 0.7
