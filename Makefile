@@ -7,6 +7,8 @@ BIN := $(VENV)/bin
 TORCH ?= torch==2.13.0
 PYTEST_ARGS ?=
 
+PLUGIN_VENV ?= .venv-plugins
+
 .PHONY: demo test test-slow test-plugins system-deps install lint
 
 system-deps:
@@ -36,6 +38,16 @@ test: install
 
 test-slow: install
 	COLMASK_PROGRESS=0 $(BIN)/pytest -m slow tests integration $(PYTEST_ARGS)
+
+# the learned-model plugins need torchvision (torch 2.14.1), so they get their own venv
+$(PLUGIN_VENV)/bin/colmask: pyproject.toml plugins/install-all.sh
+	$(PYTHON) -m venv $(PLUGIN_VENV)
+	PYTHON=$(PLUGIN_VENV)/bin/python bash plugins/install-all.sh > $(PLUGIN_VENV).log 2>&1 \
+	  || { tail -30 $(PLUGIN_VENV).log; exit 1; }
+	@touch $@
+
+test-plugins: system-deps $(PLUGIN_VENV)/bin/colmask
+	COLMASK_PROGRESS=0 $(PLUGIN_VENV)/bin/pytest -m "not slow" plugins tests/test_yolo_dataset.py $(PYTEST_ARGS)
 
 lint: install
 	$(BIN)/ruff check .

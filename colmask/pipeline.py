@@ -189,20 +189,27 @@ def demo(
 
 
 def evaluate_against_gt(work: Path, gt: Path) -> dict[str, str]:
-    """Markdown tables of mask, sparse and dense quality against a synthetic sequence's GT."""
-    from colmask.evaluation import dense, sparse
-    from colmask.evaluation import masks as mask_eval
-    from colmask.markdown import table
+    """Markdown tables of mask, sparse and dense quality against a synthetic sequence's GT.
 
-    m = mask_eval.evaluate(work / MASKS, gt / "masks", ignore=gt / "camera_mask.png")
-    keys = ["mIoU", "mDice", "mPrecision", "mRecall", "micro_IoU", "pixel_accuracy"]
-    out = {"Mask quality vs ground truth (paper Table 2 columns)":
-           table(keys, [[m[k] for k in keys]])}
-    s = sparse.evaluate(work / SFM / "sparse" / "0", gt / "sparse")
-    out["Camera poses vs ground truth"] = table(
-        list(s.keys())[:6], [[v for v in list(s.values())[:6]]]
-    )
-    d = dense.evaluate(work / CLOUD, gt / "scene.ply", occluder=gt / "occluder.ply")
-    out["Dense cloud vs ground truth"] = table(list(d.keys())[:8], [list(d.values())[:8]])
-    write_json(work / "evaluation.json", {"masks": m, "sparse": s, "dense": d})
+    The fused cloud is moved into the GT frame by the Sim(3) that aligns the camera
+    centres (``WORK/cloud_gt_frame.ply``), then compared with ``gt/scene.ply``.
+    """
+    from colmask import compare_tables as ct
+
+    rows = {"masks": ct.mask_row(work, gt), "sparse": ct.sparse_row(work, gt)}
+    sim = ct.camera_alignment(work / SFM / "sparse" / "0", gt / "sparse")
+    if sim is not None:
+        aligned = ct.transform_cloud(work / CLOUD, work / "cloud_gt_frame.ply", sim)
+        rows["dense"] = ct.dense_row(aligned, gt, None)
+    write_json(work / "evaluation.json", rows)
+    titles = {
+        "masks": "Mask quality vs ground truth (paper Table 2 columns, border excluded)",
+        "sparse": "Sparse reconstruction vs ground truth (paper Table 3 columns)",
+        "dense": "Dense cloud vs ground truth (accuracy, completeness, F1 per tolerance in m)",
+    }
+    out = {}
+    for kind, row in rows.items():
+        if row is not None:
+            columns = ct.COLUMNS.get(kind) or ct.dense_columns([row])
+            out[titles[kind]] = ct.to_markdown([{"method": "this run", **row}], columns)
     return out
