@@ -50,6 +50,8 @@ class GeometryOptions:
 
     prompts: PromptOptions = field(default_factory=PromptOptions)  # sparse stage (Table A1)
     work_size: int = 640  # px, longest side at which flow and segmentation run
+    match_size: int = 800  # px, longest side for the sift matcher's detection (speed)
+    match_features: int = 2048  # sift keypoints per image (speed: SIFT dominates the stage)
     flow_preset: str = "medium"  # DIS preset: ultrafast, fast or medium
     flow_cue: bool = True  # dense epipolar test of the optical flow (moving occluders)
     epipolar_low: float = 1.0  # x RANSAC threshold: epipolar term starts rising here ...
@@ -79,7 +81,11 @@ _FLOW_PRESETS = {
 
 PRESETS: dict[str, GeometryOptions] = {
     "paper": GeometryOptions(prompts=replace(PROMPT_PRESETS["paper"], stationary_cue=True)),
-    "fast": GeometryOptions(prompts=PROMPT_PRESETS["fast"], work_size=480, flow_preset="fast"),
+    "fast": GeometryOptions(
+        prompts=PROMPT_PRESETS["fast"], work_size=480, match_size=640, match_features=1024,
+        flow_preset="fast",
+        still_offsets=3,
+    ),
 }
 
 
@@ -114,7 +120,12 @@ class GeometrySegmenter(Segmenter):
         if options.flow_preset not in _FLOW_PRESETS:
             raise ColmaskError(f"unknown flow preset {options.flow_preset!r}")
         self.options = options
-        self.matcher = plugins.get("matcher", matcher)()
+        matcher_cls = plugins.get("matcher", matcher)
+        # sift takes a detection size; other matchers bring their own defaults
+        self.matcher = (
+            matcher_cls(max_size=options.match_size, max_features=options.match_features)
+            if matcher == "sift" else matcher_cls()
+        )
         self.warnings: Counter[str] = Counter()
         self.pairs: Counter[str] = Counter()
 
