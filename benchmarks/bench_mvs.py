@@ -6,11 +6,16 @@
 Every condition gets its own undistorted workspace of the synthetic sequence,
 built from the *true* model (gt/sparse), and its own ``colmask mvs`` /
 ``colmask fuse`` / ``colmask eval dense`` subprocess, so that each peak RSS
-is that run's alone. Masks are the ground-truth masks. With true poses the
-sparse stage is fixed, so "sparse-stage mask only" equals "no mask" and
-"full" equals "dense-stage mask only" here: the sparse stage's own effect is
-measured by benchmarks/bench_sfm.py. The load average is recorded beside
-every timing, because the machine may be shared.
+is that run's alone. Masks are the ground-truth masks.
+
+The poses are the true ones, so the sparse stage enters the dense stage
+only through what its points decide: the depth range (and source ranking).
+An unmasked SfM triangulates hook and cable points, which stretches the
+range towards the camera; a masked one does not. The rows emulate that:
+without the sparse-stage mask the range is ``--wide-range`` (default 2-50 m:
+camera to below the ground), with it the range comes from the clean true
+points3D. The load average is recorded beside every timing, because the
+machine may be shared.
 """
 
 from __future__ import annotations
@@ -24,7 +29,13 @@ import sys
 import time
 from pathlib import Path
 
-CONDITIONS = {"none": "No mask", "dense": "Dense-stage mask only"}
+#: name -> (Table 5 row, sparse-stage mask, dense-stage mask)
+CONDITIONS = {
+    "none": ("No mask", False, False),
+    "sparse": ("Sparse-stage mask only", True, False),
+    "dense": ("Dense-stage mask only", False, True),
+    "full": ("Full method", True, True),
+}
 
 
 def workspace(seq: Path, out: Path) -> Path:
@@ -52,6 +63,14 @@ def main() -> int:
     parser.add_argument("--conditions", nargs="+", default=list(CONDITIONS), choices=CONDITIONS)
     parser.add_argument("--threads", default="1", help="torch CPU threads for colmask mvs")
     parser.add_argument("--no-quality", action="store_true", help="speed only: skip fuse/eval")
+    parser.add_argument(
+        "--wide-range",
+        nargs=2,
+        default=["2", "50"],
+        metavar=("MIN", "MAX"),
+        help="m, depth range standing in for an unmasked sparse model",
+    )
+    parser.add_argument("--reuse", action="store_true", help="keep finished condition folders")
     args = parser.parse_args()
 
     from colmask.synth import generate
@@ -64,14 +83,23 @@ def main() -> int:
     results = []
     for preset in args.presets:
         for cond in args.conditions:
+            label, sparse_mask, dense_mask = CONDITIONS[cond]
             ws = args.out / tag / f"{preset}-{cond}"
+            done = ws / "row.json"
+            if args.reuse and done.is_file():
+                results.append(json.loads(done.read_text()))
+                print(done.read_text(), flush=True)
+                continue
             if ws.exists():
                 shutil.rmtree(ws)
             workspace(seq, ws)
-            masks = ["--masks", str(seq / "gt" / "masks")] if cond == "dense" else []
+            masks = ["--masks", str(seq / "gt" / "masks")] if dense_mask else []
+            rng = [] if sparse_mask else ["--depth-range", *args.wide_range]
             load0 = os.getloadavg()[0]
             cpu0 = os.times()
-            mvs_s = colmask("mvs", str(ws), "--preset", preset, "--threads", args.threads, *masks)
+            mvs_s = colmask(
+                "mvs", str(ws), "--preset", preset, "--threads", args.threads, *masks, *rng
+            )
             cpu1 = os.times()
             mvs = json.loads((ws / "mvs_report.json").read_text())
             row = {
@@ -79,7 +107,7 @@ def main() -> int:
                 "size": mvs["size"],
                 "images": mvs["images"],
                 "preset": preset,
-                "condition": CONDITIONS[cond],
+                "condition": label,
                 "mvs_wall_s": round(mvs_s, 1),
                 "mvs_cpu_s": round(
                     cpu1.children_user
@@ -125,6 +153,7 @@ def main() -> int:
                     far_points=ev["far_points"],
                 )
             results.append(row)
+            done.write_text(json.dumps(row) + "\n")
             print(json.dumps(row), flush=True)
     (args.out / tag / "results.json").write_text(json.dumps(results, indent=2) + "\n")
     print(
