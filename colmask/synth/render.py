@@ -8,6 +8,8 @@ occluder is nearer, the occluder mask, exactly as the renderer decided it
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -76,6 +78,10 @@ class Renderer:
         self.noise, self.noise_cell_m = noise.astype(np.float32), noise_cell_m
         self.noise_origin = np.asarray(noise_origin, np.float32)
         self.shadows = shadows
+        # numpy releases the GIL inside its loops, so shading two halves of the frame in two
+        # threads uses both cores; pixels are independent, so the output does not change
+        self.threads = max(1, min(4, len(os.sched_getaffinity(0))))
+        self.pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
         self.scene = _scene(site)
         self.surfaces = _Surfaces(site)
         # rays through pixel centres (col + 0.5, row + 0.5); z = 1, so t_hit is the z-depth
@@ -103,8 +109,9 @@ class Renderer:
         every = bool(hit.all())  # the surroundings usually catch every ray: skip the masking
         radiance = np.zeros((len(rays), 3), np.float32)
         sel = slice(None) if every else hit
-        radiance[sel] = self._shade(self.surfaces, prim[sel], hits["primitive_uvs"].numpy()[sel],
-                                    rays[sel], depth[sel], site=True)
+        radiance[sel] = self._shade_parallel(self.surfaces, prim[sel],
+                                             hits["primitive_uvs"].numpy()[sel], rays[sel],
+                                             depth[sel], site=True)
         occluder = np.zeros(len(rays), bool)
         if occluders is not None and len(occluders):
             occ = _scene(occluders).cast_rays(o3d.core.Tensor(rays))
@@ -120,6 +127,17 @@ class Renderer:
             depth = np.where(hit, depth, 0)
         return Frame(radiance.reshape(*shape, 3), depth.reshape(shape).astype(np.float32),
                      occluder.reshape(shape))
+
+    def _shade_parallel(self, surfaces: _Surfaces, prim, bary, rays, depth, site: bool):
+        """:meth:`_shade` in ``self.threads`` contiguous chunks."""
+        n = len(prim)
+        if self.pool is None or n < 20000:
+            return self._shade(surfaces, prim, bary, rays, depth, site)
+        bounds = np.linspace(0, n, self.threads + 1).astype(int)
+        jobs = [self.pool.submit(self._shade, surfaces, prim[a:b], bary[a:b], rays[a:b],
+                                 depth[a:b], site)
+                for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+        return np.concatenate([job.result() for job in jobs])
 
     def _shade(self, surfaces: _Surfaces, prim, bary, rays, depth, site: bool):
         """Albedo x (sky + sun Lambert) for N hits: prim [N], bary [N x 2] (Open3D's (u, v):
