@@ -113,8 +113,7 @@ def test_occluder_mask_is_first_hit(crane_small):
         inside = ~border
         inside[y0:y1, x0:x1] = False
         assert first_on_rig[inside].any()
-        # float32 ray/triangle ties at silhouette edges may differ by a pixel or two
-        assert (first_on_rig[inside] != occluder[inside]).sum() <= 3
+        assert (first_on_rig[inside] == occluder[inside]).all()
         assert occluder[border].all() and occluder[y0:y1, x0:x1].all()
 
 
