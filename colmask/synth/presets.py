@@ -9,6 +9,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
+from colmask.errors import ColmaskError
+
 
 @dataclass(frozen=True, kw_only=True)
 class SynthOptions:
@@ -110,8 +112,6 @@ def resolve(preset: str, *, frames: int | None = None,
     same motion more densely, and a different size keeps the field of view; the
     border scales with the width.
     """
-    from colmask.errors import ColmaskError
-
     if preset not in PRESETS:
         raise ColmaskError(f"unknown synth preset {preset!r}; valid: {', '.join(PRESETS)}")
     options = PRESETS[preset]
