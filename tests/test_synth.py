@@ -259,3 +259,19 @@ def test_texture_lookup_matches_a_direct_bilinear():
     # remap interpolates with 1/32 px weights and the atlas is 16-bit
     assert np.abs(got - want).max() < 0.02
     assert np.abs(got - want).mean() < 0.002
+
+
+@pytest.mark.integration
+def test_gt_model_works_with_debian_colmap(crane_small, tmp_path):
+    """COLMAP 3.8 reads gt/sparse (written by pycolmap 4) and undistorts the sequence with it."""
+    import shutil
+
+    if shutil.which("colmap") is None:
+        pytest.skip("colmap not on PATH")
+    out = tmp_path / "dense"
+    subprocess.run(["colmap", "image_undistorter", "--image_path", str(crane_small / "images"),
+                    "--input_path", str(crane_small / "gt" / "sparse"), "--output_path",
+                    str(out)], check=True, capture_output=True, timeout=300)
+    rec = pycolmap.Reconstruction(out / "sparse")
+    assert rec.num_reg_images() == _meta(crane_small)["frames"]
+    assert len(list((out / "images").iterdir())) == rec.num_reg_images()
