@@ -30,8 +30,8 @@ from pathlib import Path
 VARIANTS = {
     "paper": ("paper", {}),
     "fast": ("fast", {}),
-    "paper, no grid": ("paper", {"grid": False}),
-    "paper, no 2nd cue": ("paper", {"stationary_cue": False}),
+    "paper-no-grid": ("paper", {"grid": False}),
+    "paper-no-cue": ("paper", {"stationary_cue": False}),
 }
 
 
@@ -85,6 +85,37 @@ def speed(seq: Path, preset: str) -> dict:
     }
 
 
+def figure(images: Path, index: int, out: Path, context: int = 5) -> Path:
+    """Frame ``index``: raw outliers (red), prompts (blue rings), geometry mask (tint)."""
+    import dataclasses
+
+    import cv2
+    import numpy as np
+
+    from colmask.images import list_images
+    from colmask.segmenters.geometry import GeometrySegmenter
+
+    sequence = list_images(images)
+    lo, hi = max(0, index - context), min(len(sequence), index + context + 1)
+    sequence = dataclasses.replace(
+        sequence, names=sequence.names[lo:hi], sizes=sequence.sizes[lo:hi]
+    )
+    seg = GeometrySegmenter()
+    for result in seg.segment(sequence):
+        if result.index == index - lo:
+            break
+    image = cv2.cvtColor(sequence.read(index - lo), cv2.COLOR_RGB2BGR)
+    tinted = image.copy()
+    tinted[result.occluder] = (0.45 * tinted[result.occluder] + (0, 0, 140)).astype(np.uint8)
+    scale = max(1, round(image.shape[1] / 640))
+    for x, y in np.asarray(seg._last_outliers):
+        cv2.circle(tinted, (int(x), int(y)), scale, (0, 0, 255), -1)
+    for x, y in result.prompts:
+        cv2.circle(tinted, (int(x), int(y)), 6 * scale, (255, 160, 0), 2 * scale)
+    cv2.imwrite(str(out), np.hstack([image, tinted]))
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", type=Path, default=Path(tempfile.gettempdir()) / "colmask-bench")
@@ -92,8 +123,18 @@ def main() -> None:
     parser.add_argument("--variants", default=",".join(VARIANTS))
     parser.add_argument("--speed-frames", type=int, default=8)
     parser.add_argument("--json", type=Path, help="also write every number here")
+    parser.add_argument("--figures", type=Path, help="write prompt figures here and stop")
     args = parser.parse_args()
     os.environ.setdefault("COLMASK_PROGRESS", "0")
+    if args.figures:
+        args.figures.mkdir(parents=True, exist_ok=True)
+        for name, index in (("crane-easy", 30), ("crane-hard", 30)):
+            figure(dataset(args.data, name) / "images", index,
+                   args.figures / f"prompts_{name.replace('-', '_')}.png")
+        davis = Path(__file__).resolve().parents[2] / "shared/data/davis/soapbox/images"
+        if davis.is_dir():
+            figure(davis, 40, args.figures / "prompts_davis_soapbox.png")
+        return
     results: dict = {}
     for name in args.datasets.split(","):
         seq = dataset(args.data, name)

@@ -248,8 +248,12 @@ def analyse_pair(
     weight = np.where(inlier, 0.0, (1.0 - alpha) + np.minimum(e / options.eta, 1.0))
     H = None
     stationary = np.zeros(m, bool)
-    if inlier.sum() >= 8:
-        H, _ = cv2.findHomography(p0[inlier], p1[inlier], cv2.USAC_MAGSAC, options.ransac_threshold)
+    # the scene's homography comes from the inliers that move: a still occluder is
+    # epipolar-consistent under pure translation and would otherwise win the fit (H = I)
+    moving = inlier & (motion >= options.min_dominant_motion)
+    fit_h = moving if moving.sum() >= max(8, 0.2 * inlier.sum()) else inlier
+    if fit_h.sum() >= 8:
+        H, _ = cv2.findHomography(p0[fit_h], p1[fit_h], cv2.USAC_MAGSAC, options.ransac_threshold)
     if options.stationary_cue and H is not None:
         predicted = cv2.perspectiveTransform(p0[None].astype(np.float64), H)[0]
         predicted_motion = np.linalg.norm(predicted - p0, axis=1)

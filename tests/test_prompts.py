@@ -44,7 +44,8 @@ def layered_frames(n: int, occluder_dy: float = 0.0):
     Disparity d(x, y) px/frame is smooth but not affine (a curved surface), so the
     fundamental matrix (horizontal epipolar lines) is well defined.
     """
-    base, occ_tex = texture(H, W + 400, 1), texture(80, 90, 3)
+    base = texture(H, W + 400, 1)
+    occ_tex = texture(max(80, PATCH[1] - PATCH[0]), max(90, PATCH[3] - PATCH[2]), 3)
     ys, xs = np.mgrid[0:H, 0:W].astype(np.float32)
     disparity = 10.0 + 6.0 * np.sin(xs / 37.0) * np.cos(ys / 29.0)
     frames, masks = [], []
@@ -134,3 +135,20 @@ def test_one_image_and_featureless_sequences_warn(tmp_path):
     results = list(sequence_prompts(flat, SiftMatcher(), PRESETS["paper"]))
     assert all(r.info["pairs"][0]["status"] == "few_matches" for r in results)
     assert all("no_valid_pair" in r.info["warnings"] for r in results)
+
+
+def test_a_dominant_still_occluder_does_not_become_the_scene(tmp_path):
+    """Most matches on a large still patch: H must still describe the moving scene."""
+    global PATCH
+    saved, PATCH = PATCH, (20, 200, 40, 240)  # 56 % of the frame
+    try:
+        frames, masks = layered_frames(3)
+    finally:
+        PATCH = saved
+    sequence = write_sequence(tmp_path / "images", frames)
+    results = list(sequence_prompts(sequence, SiftMatcher(), PromptOptions(stationary_cue=True)))
+    for r in results:
+        for pair in r.pairs:
+            shift = pair.H_this_to_other[:2, 2] / pair.H_this_to_other[2, 2]
+            assert abs(shift[0]) > 5  # the scene's ~10 px/frame, not the patch's 0
+        assert inside(r.points, masks[r.index]).mean() >= 0.8

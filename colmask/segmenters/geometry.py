@@ -284,6 +284,7 @@ class GeometrySegmenter(Segmenter):
         if still:
             anomaly = np.maximum(anomaly, still[0])
         self._last_maps = (epi, still)  # for inspection (benchmarks, figures)
+        self._last_outliers = prompts.outliers
         if o.blur_sigma > 0:
             anomaly = cv2.GaussianBlur(anomaly, (0, 0), o.blur_sigma)
         candidate = _refine.hysteresis(anomaly, o.anomaly_threshold, o.grow_threshold)
