@@ -85,6 +85,23 @@ def speed(seq: Path, preset: str) -> dict:
     }
 
 
+def davis(folder: Path) -> dict:
+    """The geometry segmenter's raw occluders against DAVIS objects (gt: 255 = object)."""
+    import cv2
+
+    from colmask.evaluation.masks import confusion, summarize
+    from colmask.images import list_images
+    from colmask.segmenters.geometry import GeometrySegmenter
+
+    sequence = list_images(folder / "images")
+    counts = []
+    for result in GeometrySegmenter().segment(sequence):
+        stem = Path(sequence.names[result.index]).stem
+        gt = cv2.imread(str(folder / "gt" / f"{stem}.png"), cv2.IMREAD_GRAYSCALE) > 0
+        counts.append(confusion(result.occluder, gt))
+    return summarize(counts)
+
+
 def figure(images: Path, index: int, out: Path, context: int = 5) -> Path:
     """Frame ``index``: raw outliers (red), prompts (blue rings), geometry mask (tint)."""
     import dataclasses
@@ -123,6 +140,8 @@ def main() -> None:
     parser.add_argument("--variants", default=",".join(VARIANTS))
     parser.add_argument("--speed-frames", type=int, default=8)
     parser.add_argument("--json", type=Path, help="also write every number here")
+    parser.add_argument("--no-davis", dest="davis", action="store_false",
+                        help="skip ../shared/data/davis (real footage, moving objects)")
     parser.add_argument("--figures", type=Path, help="write prompt figures here and stop")
     args = parser.parse_args()
     os.environ.setdefault("COLMASK_PROGRESS", "0")
@@ -131,12 +150,12 @@ def main() -> None:
         for name, index in (("crane-easy", 30), ("crane-hard", 30)):
             figure(dataset(args.data, name) / "images", index,
                    args.figures / f"prompts_{name.replace('-', '_')}.png")
-        davis = Path(__file__).resolve().parents[2] / "shared/data/davis/soapbox/images"
-        if davis.is_dir():
-            figure(davis, 40, args.figures / "prompts_davis_soapbox.png")
+        soapbox = Path(__file__).resolve().parents[2] / "shared/data/davis/soapbox/images"
+        if soapbox.is_dir():
+            figure(soapbox, 40, args.figures / "prompts_davis_soapbox.png")
         return
     results: dict = {}
-    for name in args.datasets.split(","):
+    for name in [n for n in args.datasets.split(",") if n]:
         seq = dataset(args.data, name)
         for variant in args.variants.split(","):
             preset, options = VARIANTS[variant]
@@ -148,8 +167,14 @@ def main() -> None:
                   f"{o['mRecall']:.3f} mPrec {o['mPrecision']:.3f} | prompts {r['prompts']}"
                   f" raw fg {r['raw_foreground_ratio']:.3f} accepted {r['accepted_masks']}/"
                   f"{r['images']} | {r['s_per_image']:.2f} s/img", flush=True)
-    big = dataset(args.data, "crane-easy", frames=args.speed_frames, size=(1882, 1056))
-    for preset in ("paper", "fast"):
+    shared = Path(__file__).resolve().parents[2] / "shared" / "data" / "davis"
+    for folder in sorted(shared.glob("*")) if args.davis else []:
+        d = davis(folder)
+        results[f"davis / {folder.name}"] = d
+        print(f"davis {folder.name:13s} paper  mIoU {d['mIoU']:.3f} mRecall {d['mRecall']:.3f} "
+              f"mPrec {d['mPrecision']:.3f} ({d['n_images']} frames)", flush=True)
+    for preset in ("paper", "fast") if args.speed_frames > 0 else ():
+        big = dataset(args.data, "crane-easy", frames=args.speed_frames, size=(1882, 1056))
         s = speed(big, preset)
         results[f"speed / {preset}"] = s
         print(f"speed {preset:5s} {s['size'][0]}x{s['size'][1]}: {s['wall_s_per_image']:.2f} s/img "
