@@ -179,6 +179,8 @@ def build(
         alignment = (f"clouds aligned to the {ref_label} frame by a Sim(3) on camera centres "
                      "(images matched by name)")
         scene = gt / "scene.ply" if gt is not None else None
+        if gt is not None and not (gt / "scene.ply").is_file():
+            notes.append(f"no dense table: {gt / 'scene.ply'} not found")
         if clouds and scene is not None and scene.is_file() and _has_dense_evaluation(notes):
             tables["dense"] = _rows(clouds, lambda c: ct.dense_row(c, gt, tolerances), notes,
                                     "dense")
@@ -215,7 +217,8 @@ def render_markdown(images, gt, statuses, tables, figs, notes, alignment, n_imag
                  + (f"`{gt}`." if gt is not None else "none."))
     first = statuses[0]["options"] if statuses else {}
     shared = ", ".join(f"{k} `{first.get(k)}`" for k in
-                       ("mask_preset", "sfm_preset", "mvs_preset", "backend", "device"))
+                       ("mask_preset", "sfm_preset", "mvs_preset", "backend", "device",
+                        "camera_model", "camera_params"))
     lines += ["", f"Shared settings: {shared}; every method has its own fresh COLMAP "
               "database. Only the mask generator (and, in an ablation, the stage switches) "
               "changes.", "", "## Methods", ""]
