@@ -38,11 +38,25 @@ CONDITIONS = {
 }
 
 
-def workspace(seq: Path, out: Path) -> Path:
+def workspace(seq: Path, out: Path, first: int | None = None) -> Path:
+    """Undistorted workspace of the sequence; ``first``: only its first N frames (consecutive,
+    at the sequence's own frame spacing, unlike a shorter synthetic sequence)."""
     import pycolmap
 
+    names = sorted(p.name for p in (seq / "images").iterdir())[:first] if first else []
+    out.mkdir(parents=True, exist_ok=True)
     if not (out / "sparse").is_dir():
-        pycolmap.undistort_images(str(out), str(seq / "gt" / "sparse"), str(seq / "images"))
+        pycolmap.undistort_images(
+            str(out), str(seq / "gt" / "sparse"), str(seq / "images"), image_names=names
+        )
+        if names:  # the undistorter copies the whole model: keep the chosen frames registered
+            rec = pycolmap.Reconstruction(str(out / "sparse"))
+            keep = set(names)
+            for image_id in list(rec.reg_image_ids()):
+                image = rec.image(image_id)
+                if image.name not in keep:
+                    rec.deregister_frame(image.frame_id)
+            rec.write(str(out / "sparse"))
     return out
 
 
@@ -71,13 +85,16 @@ def main() -> int:
         help="m, depth range standing in for an unmasked sparse model",
     )
     parser.add_argument("--reuse", action="store_true", help="keep finished condition folders")
+    parser.add_argument("--first", type=int, help="use only the first N frames of the sequence")
     args = parser.parse_args()
 
     from colmask.synth import generate
 
     size = tuple(int(v) for v in args.size.split("x")) if args.size else None
     tag = f"{args.scene}-{args.frames or 'all'}-{args.size or 'native'}"
-    seq = args.out / tag / "sequence"
+    if args.first:
+        tag += f"-first{args.first}"
+    seq = args.out / tag.split("-first")[0] / "sequence"
     if not (seq / "gt" / "meta.json").is_file():
         generate(seq, preset=args.scene, seed=0, frames=args.frames, size=size, overwrite=True)
     results = []
@@ -92,7 +109,7 @@ def main() -> int:
                 continue
             if ws.exists():
                 shutil.rmtree(ws)
-            workspace(seq, ws)
+            workspace(seq, ws, args.first)
             masks = ["--masks", str(seq / "gt" / "masks")] if dense_mask else []
             rng = [] if sparse_mask else ["--depth-range", *args.wide_range]
             load0 = os.getloadavg()[0]
