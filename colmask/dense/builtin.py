@@ -14,7 +14,9 @@ on a rerun unless ``overwrite``.
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -135,6 +137,15 @@ class PatchMatchBackend(MVSBackend):
         device = _device(self.device_name)
         if self.threads is not None:
             torch.set_num_threads(max(1, int(self.threads)))
+        elif device.type == "cpu" and os.getloadavg()[0] >= (os.cpu_count() or 1):
+            # an oversubscribed machine: torch's spinning workers would starve each other
+            # (measured 10x slower with 2 threads than with 1 at load 10 on 2 cores)
+            torch.set_num_threads(1)
+            warnings.warn(
+                f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores: "
+                "PatchMatch uses 1 CPU thread (--threads N to choose)",
+                stacklevel=2,
+            )
         if device.type == "cuda":
             torch.cuda.reset_peak_memory_stats(device)
         timer = StageTimer()
