@@ -1,11 +1,15 @@
 # The two commands a newcomer runs (README): `make demo` and `make test`.
 # Each installs what it needs into .venv first; system packages come from apt.
+SHELL := /bin/bash
+.SHELLFLAGS := -o pipefail -c
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 # torch 2.13.0 (CPU) is the release the project's machines hold on disk; any torch >= 2.1 works
 TORCH ?= torch==2.13.0
 PYTEST_ARGS ?=
+# this machine's pip configuration names local package folders that may be absent
+QUIET_PIP := grep -v "is ignored: it is neither a file nor a directory" || true
 
 PLUGIN_VENV ?= .venv-plugins
 
@@ -24,8 +28,8 @@ system-deps:
 
 $(BIN)/colmask: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
-	$(BIN)/pip install -q --disable-pip-version-check $(TORCH)
-	$(BIN)/pip install -q --disable-pip-version-check -e ".[dev]"
+	$(BIN)/pip install -q --disable-pip-version-check $(TORCH) 2>&1 | { $(QUIET_PIP); }
+	$(BIN)/pip install -q --disable-pip-version-check -e ".[dev]" 2>&1 | { $(QUIET_PIP); }
 	@touch $@
 
 install: system-deps $(BIN)/colmask
