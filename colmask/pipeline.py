@@ -184,7 +184,13 @@ def demo(
         shutil.rmtree(out, ignore_errors=True)
     if not finished(scene / "gt", "meta.json") or is_incomplete(scene):
         synth.generate(scene, preset=preset, seed=0)
-    run(scene / "images", work, RunOptions(mvs_preset=mvs_preset))
+    # the synthetic camera is calibrated: use its intrinsics, as a calibrated rig would
+    camera = _read_json(scene / "gt" / "meta.json")["camera"]
+    options = RunOptions(
+        mvs_preset=mvs_preset, sfm_preset="calibrated", camera_model=camera["model"],
+        camera_params=",".join(f"{p:.6f}" for p in camera["params"]),
+    )
+    run(scene / "images", work, options)
     return run_report.write(work, scene / "images", evaluate_against_gt(work, scene / "gt"))
 
 

@@ -84,6 +84,11 @@ PRESETS = {
     "paper": SfMOptions(),
     # for quick looks and CI: fewer, coarser features and a shorter matching window
     "fast": SfMOptions(max_image_size=1600, max_num_features=4096, overlap=5),
+    # calibrated cameras: the paper's settings with the given intrinsics kept fixed. Looking
+    # straight down on a nearly flat site, focal length and scene depth explain the images
+    # equally well, so refining the focal length lets the model shrink in depth
+    # (docs/sparse.md); with known intrinsics there is nothing to gain from refining them.
+    "calibrated": SfMOptions(refine_focal_length=False, refine_extra_params=False),
 }
 
 
