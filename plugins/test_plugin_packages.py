@@ -8,6 +8,8 @@ ones ``colmask.plugins.KNOWN_EXTRAS`` sends users to it for.
 from __future__ import annotations
 
 import ast
+import importlib.metadata
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -74,3 +76,31 @@ def test_install_script_parses():
     text = (HERE / "install-all.sh").read_text()
     for folder in PLUGINS:
         assert folder.name in text
+
+
+@pytest.mark.parametrize(
+    "dist, components",
+    [
+        ("colmask-sam2", {"geometry-sam2": "segmenter", "manual-sam2": "segmenter"}),
+        ("colmask-lightglue", {"lightglue": "matcher"}),
+        ("colmask-yolo", {"yolo-box": "segmenter"}),
+        ("colmask-text", {"text-prompt": "segmenter"}),
+    ],
+)
+def test_colmask_plugins_lists_an_installed_plugin(
+    dist, components, monkeypatch, capsys, fresh_registry
+):
+    """Through its real entry point: ``colmask plugins`` names its components and version."""
+    try:
+        version = importlib.metadata.version(dist)
+    except importlib.metadata.PackageNotFoundError:
+        pytest.skip(f"{dist} is not installed as a distribution")
+    from colmask.cli import main
+
+    monkeypatch.setenv("COLMASK_LOAD_PLUGINS", dist)
+    fresh_registry.reset()
+    assert main(["plugins", "--json"]) == 0
+    rows = {r["name"]: r for r in json.loads(capsys.readouterr().out)}
+    for name, kind in components.items():
+        assert rows[name]["plugin"] == dist and rows[name]["version"] == version
+        assert rows[name]["kind"] == kind

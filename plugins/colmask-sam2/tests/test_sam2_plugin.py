@@ -7,7 +7,6 @@ files. They say nothing about mask quality.
 
 from __future__ import annotations
 
-import importlib.metadata
 import json
 
 import cv2
@@ -274,18 +273,3 @@ def test_manual_sam2_propagates_to_every_frame_through_the_mask_stage(
     assert [i["prompted"] for i in report["images"]] == [False, True, False]
     assert report["images"][1]["prompts"] == [[33.0, 25.0]]
     assert plugins.get("segmenter", "manual-sam2").postprocess.closing == 5  # Table A2
-
-
-def test_colmask_plugins_lists_the_sam2_segmenters(monkeypatch, capsys, fresh_registry):
-    try:
-        version = importlib.metadata.version("colmask-sam2")
-    except importlib.metadata.PackageNotFoundError:
-        pytest.skip("colmask-sam2 is not installed as a distribution")
-    from colmask.cli import main
-
-    monkeypatch.setenv("COLMASK_LOAD_PLUGINS", "colmask-sam2")
-    fresh_registry.reset()
-    assert main(["plugins", "--json"]) == 0
-    rows = {r["name"]: r for r in json.loads(capsys.readouterr().out)}
-    for name in ("geometry-sam2", "manual-sam2"):
-        assert rows[name]["plugin"] == "colmask-sam2" and rows[name]["version"] == version

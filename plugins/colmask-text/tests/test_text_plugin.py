@@ -4,9 +4,6 @@ prove the plumbing only (loading, prompt, union of instances), not mask quality.
 
 from __future__ import annotations
 
-import importlib.metadata
-import json
-
 import cv2
 import numpy as np
 import pytest
@@ -218,18 +215,3 @@ def test_prompt_text_and_postprocessing_follow_the_paper():
     assert (TextPromptSegmenter.postprocess.closing, TextPromptSegmenter.postprocess.opening) == (
         3, 3
     )
-
-
-def test_colmask_plugins_lists_text_prompt(monkeypatch, capsys, fresh_registry):
-    try:
-        version = importlib.metadata.version("colmask-text")
-    except importlib.metadata.PackageNotFoundError:
-        pytest.skip("colmask-text is not installed as a distribution")
-    from colmask.cli import main
-
-    monkeypatch.setenv("COLMASK_LOAD_PLUGINS", "colmask-text")
-    fresh_registry.reset()
-    assert main(["plugins", "--json"]) == 0
-    rows = [r for r in json.loads(capsys.readouterr().out) if r["name"] == "text-prompt"]
-    assert len(rows) == 1 and rows[0]["plugin"] == "colmask-text"
-    assert rows[0]["version"] == version

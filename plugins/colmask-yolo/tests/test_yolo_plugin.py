@@ -3,8 +3,6 @@ export-yolo datasets read back by Ultralytics' own loader and trained on."""
 
 from __future__ import annotations
 
-import importlib.metadata
-import json
 import os
 import subprocess
 import sys
@@ -181,18 +179,3 @@ def test_train_on_an_export_then_segment_with_the_trained_weights(tmp_path):
     assert segmenter.class_ids == [0]
     results = list(segmenter.segment(list_images(images)))
     assert len(results) == 6 and all(r.occluder.shape == (64, 96) for r in results)
-
-
-def test_colmask_plugins_lists_yolo_box(monkeypatch, capsys, fresh_registry):
-    try:
-        version = importlib.metadata.version("colmask-yolo")
-    except importlib.metadata.PackageNotFoundError:
-        pytest.skip("colmask-yolo is not installed as a distribution")
-    from colmask.cli import main
-
-    monkeypatch.setenv("COLMASK_LOAD_PLUGINS", "colmask-yolo")
-    fresh_registry.reset()
-    assert main(["plugins", "--json"]) == 0
-    rows = [r for r in json.loads(capsys.readouterr().out) if r["name"] == "yolo-box"]
-    assert len(rows) == 1 and rows[0]["plugin"] == "colmask-yolo"
-    assert rows[0]["version"] == version and rows[0]["kind"] == "segmenter"
