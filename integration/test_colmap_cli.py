@@ -33,7 +33,9 @@ EXTRACT = ["--SiftExtraction.use_gpu", "0", "--ImageReader.camera_model", "PINHO
 MATCH = ["--SiftMatching.use_gpu", "0", "--SequentialMatching.overlap", "10",
          "--SequentialMatching.quadratic_overlap", "1", "--SequentialMatching.loop_detection", "0"]
 MIN_MODEL_SIZE = 10  # COLMAP's Mapper.min_model_size
-MAP = ["--Mapper.ba_refine_principal_point", "0", "--Mapper.init_min_tri_angle", "16"]
+# one mapper thread: multi-threaded bundle adjustment made COLMAP 3.8 differ run to run
+MAP = ["--Mapper.ba_refine_principal_point", "0", "--Mapper.init_min_tri_angle", "16",
+       "--Mapper.num_threads", "1"]
 
 
 def colmap(*args: str, cwd: Path) -> None:
