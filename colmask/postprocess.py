@@ -14,7 +14,7 @@ the validity map is True = valid.
 from __future__ import annotations
 
 from collections.abc import Iterable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -207,8 +207,3 @@ def validity_map(occluder: np.ndarray | None, border: np.ndarray) -> np.ndarray:
     if occluder.shape != border.shape:
         raise ValueError(f"occluder {occluder.shape} and border {border.shape} differ in size")
     return ~(occluder | border)
-
-
-def with_overrides(options: PostprocessOptions, **overrides) -> PostprocessOptions:
-    """A copy of ``options`` with the given fields changed (CLI flags)."""
-    return replace(options, **{k: v for k, v in overrides.items() if v is not None})
