@@ -5,6 +5,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
+from fakes.translating import translating_frames
 
 from colmask import plugins
 from colmask.evaluation.masks import confusion, evaluate
@@ -32,19 +33,10 @@ def write_sequence(folder, n: int, occluder_dy: float = 0.0, parallax: float = 1
     homography within a few px; the flow test needs parallax for a well-posed F.
     """
     base, occ = texture(H, W + 600, 1), texture(80, 90, 3)[..., ::-1]
-    ys, xs = np.mgrid[0:H, 0:W].astype(np.float32)
-    disparity = 10.0 + parallax * np.sin(xs / 37.0) * np.cos(ys / 29.0)
+    frames, masks = translating_frames(base, occ, (H, W), PATCH, n, occluder_dy, parallax)
     folder.mkdir(parents=True, exist_ok=True)
-    masks = []
-    for t in range(n):
-        img = cv2.remap(base, xs + t * disparity, ys, cv2.INTER_LINEAR)
-        y0, y1, x0, x1 = PATCH
-        dy = round(occluder_dy * t)
-        img[y0 + dy:y1 + dy, x0:x1] = occ[: y1 - y0, : x1 - x0]
-        mask = np.zeros((H, W), bool)
-        mask[y0 + dy:y1 + dy, x0:x1] = True
+    for t, img in enumerate(frames):
         cv2.imwrite(str(folder / f"f{t:02d}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
-        masks.append(mask)
     return list_images(folder), masks
 
 

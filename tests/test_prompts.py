@@ -13,6 +13,7 @@ import json
 import cv2
 import numpy as np
 import pytest
+from fakes.translating import translating_frames
 
 from colmask.images import list_images
 from colmask.matchers import SiftMatcher
@@ -46,19 +47,7 @@ def layered_frames(n: int, occluder_dy: float = 0.0):
     """
     base = texture(H, W + 400, 1)
     occ_tex = texture(max(80, PATCH[1] - PATCH[0]), max(90, PATCH[3] - PATCH[2]), 3)
-    ys, xs = np.mgrid[0:H, 0:W].astype(np.float32)
-    disparity = 10.0 + 6.0 * np.sin(xs / 37.0) * np.cos(ys / 29.0)
-    frames, masks = [], []
-    for t in range(n):
-        img = cv2.remap(base, xs + t * disparity, ys, cv2.INTER_LINEAR)
-        y0, y1, x0, x1 = PATCH
-        dy = round(occluder_dy * t)
-        img[y0 + dy:y1 + dy, x0:x1] = occ_tex[: y1 - y0, : x1 - x0]
-        mask = np.zeros((H, W), bool)
-        mask[y0 + dy:y1 + dy, x0:x1] = True
-        frames.append(img)
-        masks.append(mask)
-    return frames, masks
+    return translating_frames(base, occ_tex, (H, W), PATCH, n, occluder_dy, parallax=6.0)
 
 
 def write_sequence(folder, frames):
