@@ -8,11 +8,11 @@ arguments. The handler calls one Python function and returns an exit code.
 from __future__ import annotations
 
 import argparse
-import importlib
 import sys
 import warnings
 
 from colmask import __version__
+from colmask.cli.common import add_commands
 from colmask.errors import ColmaskError
 
 #: command modules under colmask.cli, in ``--help`` order
@@ -42,14 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"colmask {__version__}")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for name in COMMANDS:
-        try:
-            module = importlib.import_module(f"colmask.cli.{name}")
-        except ModuleNotFoundError as exc:
-            if exc.name != f"colmask.cli.{name}":
-                raise
-            continue  # a command still being built
-        module.add_parser(subparsers)
+    add_commands(subparsers, COMMANDS)
     return parser
 
 

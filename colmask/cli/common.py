@@ -3,7 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import importlib
 from pathlib import Path
+
+
+def add_commands(subparsers, modules: tuple[str, ...]) -> None:
+    """Import each ``colmask.cli.<module>`` and let it add its subcommand."""
+    for name in modules:
+        importlib.import_module(f"colmask.cli.{name}").add_parser(subparsers)
 
 
 def add_output(parser: argparse.ArgumentParser, *, help: str, required: bool = True) -> None:

@@ -5,7 +5,7 @@ Each lives in ``colmask/cli/eval_<kind>.py`` with ``add_parser(subparsers)``.
 
 from __future__ import annotations
 
-import importlib
+from colmask.cli.common import add_commands
 
 KINDS = ("masks", "sparse", "dense")
 
@@ -16,11 +16,4 @@ def add_parser(subparsers) -> None:
         description="Measure colmask's outputs against ground truth.",
     )
     kinds = parser.add_subparsers(dest="eval_kind", metavar="KIND", required=True)
-    for kind in KINDS:
-        try:
-            module = importlib.import_module(f"colmask.cli.eval_{kind}")
-        except ModuleNotFoundError as exc:
-            if exc.name != f"colmask.cli.eval_{kind}":
-                raise
-            continue
-        module.add_parser(kinds)
+    add_commands(kinds, tuple(f"eval_{kind}" for kind in KINDS))
