@@ -9,6 +9,7 @@ is installed).
 
     python benchmarks/bench_sfm.py -o bench-sfm                       # everything
     python benchmarks/bench_sfm.py -o bench-sfm --scenes crane-easy --presets paper
+    python benchmarks/bench_sfm.py -o bench-sfm --presets calibrated   # true intrinsics, fixed
 
 Writes ``OUT/bench_sfm.json``, ``OUT/<scene>_two_view_graph.png`` (Figure 4:
 per-boundary verified edges and inlier ratio, all conditions) and prints
@@ -60,8 +61,11 @@ def run_one(scene_dir: Path, work: Path, masks: Path | None, preset: str,
             reuse: bool = False) -> dict:
     finished = (work / "sfm_report.json").is_file() and not is_incomplete(work)
     if not (reuse and finished):
+        # the calibrated preset gets the synthetic camera's true intrinsics
+        camera = synth.calibration(scene_dir / "gt")[1] if preset == "calibrated" else None
         try:
-            reconstruct(scene_dir / "images", work, masks=masks, preset=preset, overwrite=True)
+            reconstruct(scene_dir / "images", work, masks=masks, preset=preset,
+                        camera_params=camera, overwrite=True)
         except ColmaskError as exc:
             print(f"  {exc}", file=sys.stderr)  # a failed SfM still wrote its report
     report = json.loads((work / "sfm_report.json").read_text())

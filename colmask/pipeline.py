@@ -185,11 +185,9 @@ def demo(
     if not finished(scene / "gt", "meta.json") or is_incomplete(scene):
         synth.generate(scene, preset=preset, seed=0)
     # the synthetic camera is calibrated: use its intrinsics, as a calibrated rig would
-    camera = _read_json(scene / "gt" / "meta.json")["camera"]
-    options = RunOptions(
-        mvs_preset=mvs_preset, sfm_preset="calibrated", camera_model=camera["model"],
-        camera_params=",".join(f"{p:.6f}" for p in camera["params"]),
-    )
+    model, params = synth.calibration(scene / "gt")
+    options = RunOptions(mvs_preset=mvs_preset, sfm_preset="calibrated", camera_model=model,
+                         camera_params=params)
     run(scene / "images", work, options)
     return run_report.write(work, scene / "images", evaluate_against_gt(work, scene / "gt"))
 

@@ -1,4 +1,4 @@
-"""colmask compare end to end on crane-small: real runs, fast presets (slow)."""
+"""colmask compare end to end on crane-small: real runs, calibrated SfM, fast MVS (slow)."""
 
 from __future__ import annotations
 
@@ -6,23 +6,29 @@ import json
 
 import pytest
 
-from colmask import plugins
+from colmask import plugins, synth
 from colmask.cli import main
 
 # every method is a full `colmask run`: the module's first test also builds the comparison
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(3600)]
 
 
+def _calibrated(crane):
+    # known intrinsics, as the demo runs: an estimated focal length on this short, flat
+    # sequence registers anything from 11 to 24 images depending on the thread count
+    return ["--sfm-preset", "calibrated", "--camera-params", synth.calibration(crane / "gt")[1]]
+
+
 @pytest.fixture(scope="module")
 def compared(crane_small, tmp_path_factory):
-    """``colmask compare`` with none, gt (and geometry when installed), fast presets."""
+    """``colmask compare`` with none, gt (and geometry when installed), fast MVS."""
     segmenters = ["none", "gt"] + (["geometry"] if "geometry" in plugins.names("segmenter")
                                    else [])
     report = tmp_path_factory.mktemp("compare") / "report"
     code = main([
         "compare", str(crane_small / "images"), "-o", str(report),
         "--segmenters", ",".join(segmenters), "--gt", str(crane_small / "gt"),
-        "--sfm-preset", "fast", "--mvs-preset", "fast",
+        *_calibrated(crane_small), "--mvs-preset", "fast",
     ])
     return report, segmenters, code
 
@@ -68,7 +74,7 @@ def test_a_rerun_reuses_every_finished_method(compared, crane_small):
     code = main([
         "compare", str(crane_small / "images"), "-o", str(report),
         "--segmenters", ",".join(segmenters), "--gt", str(crane_small / "gt"),
-        "--sfm-preset", "fast", "--mvs-preset", "fast",
+        *_calibrated(crane_small), "--mvs-preset", "fast",
     ])
     assert code == 0
     summary = json.loads((report / "compare.json").read_text())
@@ -76,4 +82,4 @@ def test_a_rerun_reuses_every_finished_method(compared, crane_small):
     assert {p: p.stat().st_mtime_ns for p in report.glob("methods/*/cloud.ply")} == before
     # other settings on the same report are refused, naming the setting
     assert main(["compare", str(crane_small / "images"), "-o", str(report),
-                 "--segmenters", "none", "--sfm-preset", "paper", "--mvs-preset", "fast"]) == 2
+                 "--segmenters", "none", "--sfm-preset", "fast", "--mvs-preset", "fast"]) == 2

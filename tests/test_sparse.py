@@ -12,7 +12,7 @@ import numpy as np
 import pycolmap
 import pytest
 
-from colmask import sparse
+from colmask import sparse, synth
 from colmask.errors import ColmaskError
 from colmask.mask_files import read_mask, write_mask
 from colmask.sparse import PRESETS, parse_camera_params, reconstruct
@@ -146,9 +146,14 @@ def test_help(command):
 def crane_runs(crane_small, tmp_path_factory):
     """crane-small reconstructed with ground-truth masks, and without."""
     root = tmp_path_factory.mktemp("sfm")
+    # known intrinsics: an estimated focal length on this short, flat sequence registers
+    # anything from 11 to 24 images depending on the thread count (docs/sparse.md)
+    camera = synth.calibration(crane_small / "gt")[1]
     masked = reconstruct(crane_small / "images", root / "masked",
-                         masks=crane_small / "gt" / "masks", preset="fast")
-    plain = reconstruct(crane_small / "images", root / "plain", preset="fast")
+                         masks=crane_small / "gt" / "masks", preset="calibrated",
+                         camera_params=camera)
+    plain = reconstruct(crane_small / "images", root / "plain", preset="calibrated",
+                        camera_params=camera)
     return crane_small, masked, plain
 
 

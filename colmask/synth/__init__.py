@@ -18,9 +18,13 @@ Open3D and the renderer load on first use of ``generate`` or ``build_world``.
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 from colmask.synth.presets import PRESETS, SynthOptions
 
-__all__ = ["PRESETS", "SynthOptions", "World", "build_world", "frame_name", "generate"]
+__all__ = ["PRESETS", "SynthOptions", "World", "build_world", "calibration", "frame_name",
+           "generate"]
 
 _LAZY = ("World", "build_world", "frame_name", "generate")
 
@@ -31,3 +35,10 @@ def __getattr__(name: str):
 
         return getattr(sequence, name)
     raise AttributeError(f"module 'colmask.synth' has no attribute {name!r}")
+
+
+def calibration(gt: str | Path) -> tuple[str, str]:
+    """``(camera model, "fx,fy,cx,cy")`` of a synthetic sequence, from ``gt/meta.json``: the
+    intrinsics a calibrated rig would hand to ``colmask sfm --camera-params``."""
+    camera = json.loads((Path(gt) / "meta.json").read_text())["camera"]
+    return camera["model"], ",".join(f"{p:.6f}" for p in camera["params"])
