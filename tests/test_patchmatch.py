@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -17,8 +18,11 @@ from colmask.dense.patchmatch import (
     PRESETS,
     FrameCache,
     PatchMatch,
+    _compiled,
     _propagation_regions,
     _Reference,
+    affine_grid,
+    ncc_cost,
     window_offsets,
 )
 from colmask.dense.views import ViewSelectionOptions, depth_range, rank_sources
@@ -123,6 +127,95 @@ def test_anchors_are_strong_and_mask_valid(plane):
     assert len(used) > 0
     assert bool(st.valid[used].all()) and not bool(st.weak[used].any())
     assert bool((st.anchors[~st.weak] == -1).all())  # strong pixels have none
+
+
+def _ground_plane_warps(root, gt):
+    """Source coordinates (px) of every paper-window sample of view 0's valid pixels under
+    the true ground plane, by the exact homography and by ``affine_grid``: [V x S x N x 2]."""
+    ws = read_workspace(root)
+    cache = FrameCache(ws, root / "masks", torch.device("cpu"), 8)
+    view = ws.views[0]
+    sources = [i for i, _ in rank_sources(ws, view, ViewSelectionOptions())[:4]]
+    pm = PatchMatch(PRESETS["paper"], "cpu")
+    st = _Reference(cache.get(view, 1), depth_range(ws, view), torch.device("cpu"))
+    pm._setup_sources(st, [cache.get(ws.views[i], 1) for i in sources], None)
+    idx = st.valid.nonzero().squeeze(1)
+    depth = torch.as_tensor(gt["views"][0]["depth"], dtype=torch.float32).reshape(-1)[idx, None]
+    up = torch.as_tensor(view.R, dtype=torch.float32) @ torch.tensor([0.0, 0.0, 1.0])
+    normal = (up if float(up @ st.rays[idx[0]]) < 0 else -up).expand(len(idx), 1, 3)
+    mK = (normal / (-depth * (normal * st.rays[idx, None]).sum(-1))[..., None]) @ st.K_inv
+    px, py = st.x[idx].float(), st.y[idx].float()
+    pix = torch.stack([px, py, torch.ones_like(px)], 1)
+    offsets = pm.window.float()
+    q = torch.stack([px + offsets[:, :1], py + offsets[:, 1:], torch.ones(len(offsets), len(idx))],
+                    -1)  # [S x N x 3]
+    exact, affine = [], []
+    for A, b, src in zip(pm.A, pm.b, pm.srcs, strict=True):
+        H = (A - b[:, None] * mK[..., None, :])[:, 0]  # [N x 3 x 3]
+        num = torch.einsum("nij,snj->sni", H, q)
+        to_px = torch.tensor([(src.shape[1] - 1) / 2, (src.shape[0] - 1) / 2])
+        exact.append(num[..., :2] / num[..., 2:] * to_px)
+        cols = [A[:, j] - b * mK[..., j, None] for j in (0, 1)]
+        num_c = (pix @ A.T)[:, None, :] + b / depth[..., None]
+        affine.append(affine_grid(*cols, num_c[:, :, None], pm.window_basis)[0] * to_px)
+    return torch.stack(exact), torch.stack(affine)
+
+
+def test_affine_warp_matches_the_exact_homography(plane):
+    """``affine_window`` expands the homography to first order about each window centre: exact
+    there, within a fraction of a pixel at the window corners even on these small, oblique
+    toy views (on crane-easy's downward views: 4e-5 px median, docs/dense.md)."""
+    root, gt = plane
+    exact, affine = _ground_plane_warps(root, gt)
+    centre = (PatchMatch(PRESETS["paper"]).window.abs().sum(1) == 2).nonzero()  # (+-1, +-1)
+    err = (exact - affine).norm(dim=-1)  # [V x S x N] px
+    assert float(err[:, centre].max()) < 0.02
+    assert float(err.median()) < 0.05 and float(err.max()) < 0.3
+
+
+def test_affine_and_exact_warps_reach_the_same_depth(plane):
+    root, gt = plane
+    truth = gt["views"][0]["depth"]
+    for affine in (False, True):
+        res, _, _ = _estimate(root, 0, dataclasses.replace(QUICK, affine_window=affine))
+        ok = res.depth > 0
+        assert ok.mean() > 0.6
+        assert np.median(np.abs(res.depth[ok] - truth[ok]) / truth[ok]) < 0.03
+
+
+def test_a_failing_compiler_falls_back_to_the_eager_cost(plane, monkeypatch):
+    root, _ = plane
+
+    def broken(fn, **kwargs):
+        def call(*args):
+            raise RuntimeError("no C++ compiler")
+        return call
+
+    monkeypatch.setattr(torch, "compile", broken)
+    with pytest.warns(UserWarning, match="torch.compile failed.*no C.. compiler"):
+        fallen = _estimate(root, 0, dataclasses.replace(QUICK, compile=True))[0]
+    eager = _estimate(root, 0, QUICK)[0]
+    assert np.array_equal(fallen.depth, eager.depth)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not (shutil.which("g++") or shutil.which("c++")), reason="needs a C++ compiler")
+def test_compiled_cost_matches_eager(plane):
+    """The torch.compile'd NCC and affine grid compute what the eager functions do."""
+    gen = torch.Generator().manual_seed(0)
+    n, k, s = 500, 6, 18
+    w = torch.rand(n, s, generator=gen)
+    w = w / w.sum(1, keepdim=True)
+    r = torch.rand(n, s, generator=gen) * 255
+    r_c = r - (w * r).sum(1, keepdim=True)
+    samples = r.T[:, :, None] + 20 * torch.randn(s, n, k, generator=gen)  # [S x N x K]
+    args = (w, w * r_c, (w * r_c * r_c).sum(1), samples)
+    assert torch.allclose(_compiled(ncc_cost)(*args), ncc_cost(*args), atol=1e-4)
+    cols = [torch.randn(n, k, 3, generator=gen) for _ in range(2)]
+    num = torch.randn(n, k, 2, 3, generator=gen) + torch.tensor([0.0, 0.0, 3.0])
+    basis = PatchMatch(PRESETS["fast"]).window_basis
+    grid = (*cols, num, basis)
+    assert torch.allclose(_compiled(affine_grid)(*grid), affine_grid(*grid), atol=1e-5)
 
 
 @pytest.fixture(scope="module")

@@ -40,6 +40,11 @@ def add_parser(subparsers) -> None:
     parser.add_argument(
         "--threads", type=int, help="CPU threads for torch (default: all; 1 on a busy machine)"
     )
+    parser.add_argument(
+        "--compile", action="store_true",
+        help="torch.compile the matching cost: about 25%% faster on the CPU; needs a C++ "
+        "compiler, and the first run compiles for about 40 s (later runs reuse torch's cache)",
+    )
     add_overwrite(parser)
     parser.set_defaults(func=run)
 
@@ -58,6 +63,7 @@ def run(args: argparse.Namespace) -> int:
         overwrite=args.overwrite,
         depth_range=args.depth_range,
         threads=args.threads,
+        compile=args.compile,
     )
     report_path = Path(args.dense) / "mvs_report.json"
     if report_path.is_file():

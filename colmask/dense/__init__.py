@@ -20,12 +20,14 @@ def run(
     overwrite: bool = False,
     depth_range: tuple[float, float] | None = None,
     threads: int | None = None,
+    compile: bool = False,
 ) -> Path:
     """Depth and normal maps for every image of ``workspace``; returns ``workspace/stereo``.
 
     Images whose maps are already complete are skipped unless ``overwrite``.
     ``depth_range`` (m) replaces the range taken from the sparse points; ``threads``
-    sets torch's CPU threads (default: torch's own).
+    sets torch's CPU threads (default: torch's own); ``compile`` asks the backend to
+    torch.compile its matching cost.
     """
     from colmask import plugins
 
@@ -35,6 +37,8 @@ def run(
         options["depth_range"] = tuple(depth_range)
     if threads is not None:
         options["threads"] = threads
+    if compile:
+        options["compile"] = True
     try:
         instance = cls(**options)
     except TypeError as exc:

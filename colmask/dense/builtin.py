@@ -113,6 +113,7 @@ class PatchMatchBackend(MVSBackend):
         overwrite: bool = False,
         options: PatchMatchOptions | None = None,
         threads: int | None = None,
+        compile: bool = False,
     ) -> None:
         if options is None:
             if preset not in PRESETS:
@@ -120,6 +121,8 @@ class PatchMatchBackend(MVSBackend):
                     f"unknown MVS preset {preset!r}; valid: {', '.join(sorted(PRESETS))}"
                 )
             options = PRESETS[preset]
+        if compile:
+            options = dataclasses.replace(options, compile=True)
         if depth_range is not None and not (0 < depth_range[0] < depth_range[1]):
             raise ColmaskError(
                 f"--depth-range needs 0 < MIN < MAX, got {depth_range[0]} {depth_range[1]}"

@@ -21,6 +21,7 @@ Table A1's sigma_color).
 from __future__ import annotations
 
 import math
+import warnings
 from collections import OrderedDict
 from dataclasses import dataclass
 
@@ -45,6 +46,8 @@ class PatchMatchOptions:
     window_radius: int = 5  # px, strong support radius (Table A1: 5)
     window_step: int = 2  # px, strong support increment (Table A1: 2) -> offsets +-1, +-3, +-5
     sparse_window: bool = False  # keep every other window sample (checkerboard): half the cost
+    affine_window: bool = False  # first-order warp about each window centre (docs/dense.md)
+    compile: bool = False  # torch.compile the NCC and the affine grid (needs a C++ compiler)
     anchor_radius: int = 5  # px, weak-pixel anchor window radius (Table A1: 5)
     anchor_step: int = 5  # px, anchor window increment (Table A1: 5) -> 3 x 3 samples
     sigma_spatial: float = 5.0  # px, bilateral NCC weight (Table A1: 5)
@@ -78,6 +81,7 @@ PRESETS = {
         scales=(4, 2),
         iterations=(3, 2),
         sparse_window=True,
+        affine_window=True,
         refine_candidates=2,
         far_lines=(3, 7, 11, 15, 19, 23),
         anchor_directions=4,
@@ -244,6 +248,73 @@ class _Reference:
         self.cost = torch.full((n,), math.inf, device=device)
         self.weak = torch.zeros(n, dtype=torch.bool, device=device)
         self.anchors: torch.Tensor | None = None  # [HW x A] flat anchor index, -1 = none
+        self.windows: dict[str, tuple] = {}  # PatchMatch._window_stats, per window kind
+
+
+def ncc_cost(w: torch.Tensor, wr: torch.Tensor, var_r: torch.Tensor, s: torch.Tensor):
+    """Bilateral-weighted NCC cost [N x K] in [0, 2] (2 = undefined).
+
+    w: [N x S] reference weights summing to 1; wr: [N x S] w times the reference samples
+    minus their weighted mean; var_r: [N] their weighted variance; s: [S x N x K] source
+    samples, sample-major, so that the weighted sums accumulate one sample at a time over
+    contiguous [N x K] planes. The samples are taken relative to the first one: variance and
+    covariance do not change, but the one-pass variance no longer cancels grey levels of
+    ~255^2 in float32 (a flat window's variance would be noise otherwise).
+    """
+    w_t, wr_t = w.T.contiguous(), wr.T.contiguous()  # [S x N]
+    mean_s = torch.zeros(s.shape[1:], device=s.device)
+    cov, sq = torch.zeros_like(mean_s), torch.zeros_like(mean_s)
+    for j in range(len(s)):
+        x = s[j] - s[0]
+        mean_s.addcmul_(x, w_t[j, :, None])
+        cov.addcmul_(x, wr_t[j, :, None])
+        sq.addcmul_(x * x, w_t[j, :, None])
+    var_s = sq - mean_s**2
+    ok = (var_s > 1e-5) & (var_r[:, None] > 1e-5)
+    ncc = cov / torch.sqrt((var_r[:, None] * var_s).clamp_min(1e-12))
+    return torch.where(ok, (1 - ncc).clamp(0, 2), torch.full_like(ncc, 2.0))
+
+
+def affine_grid(col0, col1, num, basis) -> torch.Tensor:
+    """grid_sample coordinates [1 x S x N*C*K x 2] of windows around C centres q per pixel,
+    through the homography H expanded to first order about each centre:
+    ``g + dx J_x + dy J_y``, exact at the centre, for the offsets in ``basis`` [S x 3] (rows
+    1, dx, dy). One matrix product instead of a perspective division per sample
+    (``affine_window``, docs/dense.md). col0, col1: H's first two columns [N x K x 3];
+    num: H q [N x K x C x 3], normalised source coordinates."""
+    n, k, c, _ = num.shape
+    num = num.transpose(1, 2)  # [N x C x K x 3]: centres before hypotheses
+    inv_z = num[..., 2:].clamp_min(1e-8).reciprocal()
+    g = num[..., :2] * inv_z  # [N x C x K x 2]
+    jx, jy = ((col[:, None, :, :2] - g * col[:, None, :, 2:]) * inv_z for col in (col0, col1))
+    grid = torch.mm(basis, torch.stack([g, jx, jy]).reshape(3, -1))  # [S x N*C*K*2]
+    return grid.reshape(1, len(basis), n * c * k, 2)
+
+
+def _sample(gray: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
+    """Bilinear samples [1 x 1 x A x B] of ``gray`` [H x W] at ``grid`` [1 x A x B x 2]
+    (normalised coordinates, -1 and 1 at the border pixel centres; clamped to the border)."""
+    return F.grid_sample(gray[None, None], grid, mode="bilinear", padding_mode="border",
+                         align_corners=True)
+
+
+def _compiled(fn):
+    """``fn`` through torch.compile (dynamic shapes); eager ``fn`` from the first call on
+    where compiling fails (no C++ compiler, an unsupported platform), with a warning."""
+    compiled = torch.compile(fn, dynamic=True)
+    current = [compiled]
+
+    def call(*args):
+        if current[0] is compiled:
+            try:
+                return compiled(*args)
+            except Exception as exc:  # noqa: BLE001 - any compiler failure: run eagerly
+                warnings.warn(f"torch.compile failed ({type(exc).__name__}: {exc}); PatchMatch "
+                              "runs without it", stacklevel=2)
+                current[0] = fn
+        return fn(*args)
+
+    return call
 
 
 class PatchMatch:
@@ -256,8 +327,20 @@ class PatchMatch:
             window_offsets(options.window_radius, options.window_step, options.sparse_window),
             device=self.device,
         )
+        # torch.compile fuses the elementwise work; grid_sample stays eager (inductor's
+        # decomposition of it is slower than ATen's kernel on the CPU)
+        self._ncc, self._affine_grid = (
+            (_compiled(ncc_cost), _compiled(affine_grid)) if options.compile
+            else (ncc_cost, affine_grid)
+        )
         self.anchor_window = torch.as_tensor(
-            window_offsets(options.anchor_radius, options.anchor_step), device=self.device
+            window_offsets(options.anchor_radius, options.anchor_step),
+            device=self.device,
+        )
+        # [S x 3] rows (1, dx, dy) of each window, for the affine warp
+        self.window_basis, self.anchor_basis = (
+            torch.cat([torch.ones(len(w), 1, device=self.device), w.float()], 1)
+            for w in (self.window, self.anchor_window)
         )
         self.regions = [
             torch.as_tensor(r, device=self.device) for r in _propagation_regions(options.far_lines)
@@ -406,14 +489,25 @@ class PatchMatch:
         st.weak = st.valid & ((st.cost > self.o.weak_cost) | (std < self.o.weak_std))
 
     def _window_std(self, st: _Reference) -> torch.Tensor:
-        out = torch.empty(st.H * st.W, device=self.device)
-        step = max(1, self.o.batch_elements // len(self.window))
-        for start in range(0, st.H * st.W, step):
-            idx = torch.arange(start, min(start + step, st.H * st.W), device=self.device)
-            r, w = self._ref_samples(st, idx, self.window, None)
-            mean = (w * r).sum(-1)
-            out[idx] = ((w * r * r).sum(-1) - mean**2).clamp_min(0).sqrt()
-        return out
+        return self._window_stats(st, "centre")[2].sqrt()
+
+    def _window_stats(self, st: _Reference, which: str):
+        """Reference side of the cost for every pixel, computed once per scale: bilateral
+        weights w [HW x S] (summing to 1), w times the samples minus their weighted mean
+        [HW x S] and the weighted variance [HW] of the ``centre`` or an ``anchor`` window."""
+        if which not in st.windows:
+            offsets = self.window if which == "centre" else self.anchor_window
+            n = st.H * st.W
+            w = torch.empty(n, len(offsets), device=self.device)
+            wr, var = torch.empty_like(w), torch.empty(n, device=self.device)
+            step = max(1, self.o.batch_elements // len(offsets))
+            for start in range(0, n, step):
+                idx = torch.arange(start, min(start + step, n), device=self.device)
+                r, wb = self._ref_samples(st, idx, offsets, None)
+                rc = r - (wb * r).sum(-1, keepdim=True)
+                w[idx], wr[idx], var[idx] = wb, wb * rc, (wb * rc * rc).sum(-1).clamp_min(0)
+            st.windows[which] = (w, wr, var)
+        return st.windows[which]
 
     def _find_anchors(self, st: _Reference, scale: int) -> None:
         """Per weak pixel up to ``anchor_directions`` anchors: the nearest strong, mask-valid
@@ -465,22 +559,6 @@ class PatchMatch:
         w = torch.exp(-spatial[None] - colour)
         return r, w / w.sum(-1, keepdim=True)
 
-    def _ncc(
-        self, r_c: torch.Tensor, var_r: torch.Tensor, w: torch.Tensor, s: torch.Tensor
-    ) -> torch.Tensor:
-        """Bilateral-weighted NCC cost [N x K] in [0, 2] (2 = undefined).
-
-        r_c: [N x S] reference samples minus their weighted mean; var_r: [N];
-        w: [N x S] weights summing to 1; s: [N x S x K] source samples.
-        """
-        ws = torch.stack([w, w * r_c], 1)  # [N x 2 x S]
-        m = torch.bmm(ws, s)  # [N x 2 x K]: weighted mean of s, weighted covariance
-        mean_s, cov = m[:, 0], m[:, 1]
-        var_s = torch.bmm(w[:, None], s * s)[:, 0] - mean_s**2
-        ok = (var_s > 1e-5) & (var_r[:, None] > 1e-5)
-        ncc = cov / torch.sqrt((var_r[:, None] * var_s).clamp_min(1e-12))
-        return torch.where(ok, (1 - ncc).clamp(0, 2), torch.full_like(ncc, 2.0))
-
     def _evaluate(
         self, st: _Reference, idx: torch.Tensor, depth: torch.Tensor, normal: torch.Tensor, it: int
     ):
@@ -513,77 +591,60 @@ class PatchMatch:
         mK = (normal / d.clamp_min(1e-9)[..., None]) @ st.K_inv  # [N x K x 3]
 
         # reference side: the centre window, and for weak pixels with anchors, 3 x 3 anchor windows
-        r, w = self._ref_samples(st, idx, self.window, None)
+        w_all, wr_all, var_all = self._window_stats(st, "centre")
+        w, wr, var_r = w_all[idx], wr_all[idx], var_all[idx]
         px, py = st.x[idx].float(), st.y[idx].float()
-        qx = px[:, None] + self.window[None, :, 0]
-        qy = py[:, None] + self.window[None, :, 1]
+        pix = torch.stack([px, py, torch.ones_like(px)], 1)  # [N x 3]
         anchors = None
         if deformable:
             anchors = st.anchors[idx]  # [N x A], -1 = none
             has = anchors >= 0
-            if has.any():
-                a = anchors.clamp_min(0)
-                flat_a = a[:, :, None].expand(-1, -1, len(self.anchor_window)).reshape(n, -1)
-                off = self.anchor_window.repeat(anchors.shape[1], 1)  # [A*9 x 2]
-                ra = st.gray[
-                    (st.y[flat_a] + off[None, :, 1]).clamp(0, st.H - 1) * st.W
-                    + (st.x[flat_a] + off[None, :, 0]).clamp(0, st.W - 1)
-                ].reshape(n, -1, len(self.anchor_window))
-                spatial = (self.anchor_window.float() ** 2).sum(-1) / (2 * self.o.sigma_spatial**2)
-                wa = torch.exp(
-                    -spatial - (ra - st.gray[a][..., None]) ** 2 / (2 * self.o.sigma_color**2)
-                )
-                wa = wa / wa.sum(-1, keepdim=True)
-                qx = torch.cat([qx, (st.x[flat_a] + off[None, :, 0]).float()], 1)
-                qy = torch.cat([qy, (st.y[flat_a] + off[None, :, 1]).float()], 1)
-            else:
+            if not has.any():
                 anchors = None
-        s_total = qx.shape[1]
-        # sample offsets from the centre, [N x S x 2]: the homography is applied as
-        # H p + (q - p) H[:, :2]^T (two fused multiply-adds), laid out [N x S x K x 3]
-        # so that the grid_sample coordinates come out contiguous
-        delta = torch.stack([qx - px[:, None], qy - py[:, None]], -1)
-        s0 = len(self.window)
-        mean_r = (w * r).sum(-1, keepdim=True)
-        r_c = r - mean_r
-        var_r = (w * r_c * r_c).sum(-1)
         if anchors is not None:
-            mean_a = (wa * ra).sum(-1, keepdim=True)
-            ra_c = ra - mean_a
-            var_a = (wa * ra_c * ra_c).sum(-1)  # [N x A]
+            a = anchors.clamp_min(0)
+            na, nw = anchors.shape[1], len(self.anchor_window)
+            wa_all, wra_all, vara_all = self._window_stats(st, "anchor")
+            fa = a.reshape(-1)  # [N*A] anchor pixels, pixel-major
+            wa, wra, var_a = wa_all[fa], wra_all[fa], vara_all[fa]
+            q_a = torch.stack([st.x[a], st.y[a], torch.ones_like(a)], -1).float()  # [N x A x 3]
+        s0 = len(self.window)
+        if not self.o.affine_window:  # offsets [S x N] of every sample from p, for the exact warp
+            qx = px[:, None] + self.window[None, :, 0]
+            qy = py[:, None] + self.window[None, :, 1]
+            if anchors is not None:
+                off = self.anchor_window.repeat(na, 1)  # [A*nw x 2]
+                flat_a = a[:, :, None].expand(-1, -1, nw).reshape(n, -1)
+                qx = torch.cat([qx, st.x[flat_a] + off[None, :, 0]], 1)
+                qy = torch.cat([qy, st.y[flat_a] + off[None, :, 1]], 1)
+            dx, dy = (qx - px[:, None]).T, (qy - py[:, None]).T
 
         costs, valids = [], []
         for v, src in enumerate(self.srcs):
-            H = self.A[v] - self.b[v][:, None] * mK[..., None, :]  # [N x K x 3 x 3]
-            num_c = (
-                H[..., 0] * px[:, None, None] + H[..., 1] * py[:, None, None] + H[..., 2]
-            )  # [N x K x 3]
-            num = torch.addcmul(num_c[:, None], delta[..., 0, None, None], H[:, None, :, :, 0])
-            num = torch.addcmul(
-                num, delta[..., 1, None, None], H[:, None, :, :, 1]
-            )  # [N x S x K x 3]
-            grid = num[..., :2] / num[..., 2:].clamp_min(1e-8)
-            samples = F.grid_sample(
-                src.gray[None, None],
-                grid.reshape(1, n * s_total, k, 2),
-                mode="bilinear",
-                padding_mode="border",
-                align_corners=True,
-            ).reshape(n, s_total, k)
-            c = self._ncc(r_c, var_r, w, samples[:, :s0])
-            if anchors is not None:
-                na, nw = anchors.shape[1], len(self.anchor_window)
-                # NCC per anchor window: fold anchors into the batch
-                ca = (
-                    self._ncc(
-                        ra_c.reshape(-1, nw),
-                        var_a.reshape(-1),
-                        wa.reshape(-1, nw),
-                        samples[:, s0:].reshape(n * na, nw, k),
+            # H = A - b mK^T, the plane-induced homography into normalised source coordinates;
+            # its value at the centre, H p = A p + b / z, needs no 3 x 3 per hypothesis
+            A, b = self.A[v], self.b[v]
+            num_c = (pix @ A.T)[:, None, :] + b / depth[..., None]  # [N x K x 3]
+            if self.o.affine_window:  # each window warped to first order about its own centre
+                cols = [A[:, j] - b * mK[..., j, None] for j in (0, 1)]  # [N x K x 3] each
+                grid = self._affine_grid(*cols, num_c[:, :, None], self.window_basis)
+                c = self._ncc(w, wr, var_r, _sample(src.gray, grid).reshape(s0, n, k))
+                if anchors is not None:
+                    num_a = (q_a @ A.T)[:, None] - b * torch.bmm(mK, q_a.transpose(1, 2))[..., None]
+                    grid = self._affine_grid(*cols, num_a, self.anchor_basis)
+                    ca = self._ncc(wa, wra, var_a, _sample(src.gray, grid).reshape(nw, n * na, k))
+            else:  # the exact homography at every sample, all windows in one batch
+                H = A - b[:, None] * mK[..., None, :]  # [N x K x 3 x 3]
+                samples = self._warp(src.gray, H, num_c, dx, dy)
+                c = self._ncc(w, wr, var_r, samples[:s0])
+                if anchors is not None:  # [A*nw x N x K], anchor-major -> [nw x N*A x K]
+                    anchor_samples = (
+                        samples[s0:].reshape(na, nw, n, k).permute(1, 2, 0, 3)
+                        .reshape(nw, n * na, k)
                     )
-                    .reshape(n, na, k)
-                    .transpose(1, 2)
-                )  # [N x K x A]
+                    ca = self._ncc(wa, wra, var_a, anchor_samples)
+            if anchors is not None:
+                ca = ca.reshape(n, na, k).transpose(1, 2)  # [N x K x A] per anchor window
                 has_f = has[:, None, :].float()
                 n_anchor = has_f.sum(-1)
                 mean_anchor = (ca * has_f).sum(-1) / n_anchor.clamp_min(1)
@@ -610,6 +671,20 @@ class PatchMatch:
         agg = self._aggregate(cost, valid, it, depth, st)
         # a plane seen from behind (n . ray >= 0) is no hypothesis at all
         return torch.where(d > 1e-9, agg, torch.full_like(agg, math.inf))
+
+    def _warp(self, gray, H, num_c, dx, dy) -> torch.Tensor:
+        """Source samples [S x N x K] of ``gray`` through the homographies H [N x K x 3 x 3]
+        at p + (dx, dy): ``num_c`` = H p [N x K x 3], offsets dx, dy [S x N] from p. The
+        homography is applied as H p + dx H[:, 0] + dy H[:, 1] per component."""
+        n, k, _ = num_c.shape
+        gx, gy, gz = (
+            torch.addcmul(torch.addcmul(num_c[..., i], dx[..., None], H[..., i, 0]),
+                          dy[..., None], H[..., i, 1])
+            for i in range(3)
+        )  # [S x N x K] each
+        inv_z = gz.clamp_min(1e-8).reciprocal_()
+        grid = torch.stack([gx.mul_(inv_z), gy.mul_(inv_z)], -1)  # [S x N x K x 2]
+        return _sample(gray, grid.reshape(1, len(dx), n * k, 2)).reshape(len(dx), n, k)
 
     def _reprojection_error(self, st, v, idx, sx, sy, flat, ok) -> torch.Tensor:
         """Forward-backward reprojection error (px, capped) through source ``v``'s depth map."""
