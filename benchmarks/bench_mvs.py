@@ -77,6 +77,7 @@ def main() -> int:
     parser.add_argument("--conditions", nargs="+", default=list(CONDITIONS), choices=CONDITIONS)
     parser.add_argument("--threads", default="1", help="torch CPU threads for colmask mvs")
     parser.add_argument("--no-quality", action="store_true", help="speed only: skip fuse/eval")
+    parser.add_argument("--compile", action="store_true", help="colmask mvs --compile")
     parser.add_argument(
         "--wide-range",
         nargs=2,
@@ -115,7 +116,8 @@ def main() -> int:
             load0 = os.getloadavg()[0]
             cpu0 = os.times()
             mvs_s = colmask(
-                "mvs", str(ws), "--preset", preset, "--threads", args.threads, *masks, *rng
+                "mvs", str(ws), "--preset", preset, "--threads", args.threads, *masks, *rng,
+                *(["--compile"] if args.compile else []),
             )
             cpu1 = os.times()
             mvs = json.loads((ws / "mvs_report.json").read_text())
@@ -125,6 +127,8 @@ def main() -> int:
                 "images": mvs["images"],
                 "preset": preset,
                 "condition": label,
+                "threads": args.threads,
+                "compile": args.compile,
                 "mvs_wall_s": round(mvs_s, 1),
                 "mvs_cpu_s": round(
                     cpu1.children_user

@@ -65,6 +65,29 @@ def test_moving_occluder_found_by_the_flow_cue(tmp_path):
     assert np.mean([iou(r, masks[r.index]) for r in results[1:-1]]) > 0.5
 
 
+def test_scene_score_marks_moved_ground_even_beside_a_still_occluder():
+    """The converse of the stillness test: textured ground that moved with the scene scores,
+    within the 4 px sway tolerance of a still patch too; the patch itself never does."""
+    from colmask.segmenters._anomaly import stillness_map
+
+    ground, patch = texture(H, W + 40, 1), texture(60, 70, 3)[..., ::-1]
+    y0, y1, x0, x1 = PATCH[0], PATCH[0] + 60, PATCH[2], PATCH[2] + 70
+    this, other = ground[:, :W].copy(), ground[:, 12:W + 12].copy()  # scene shifts 12 px left
+    this[y0:y1, x0:x1] = other[y0:y1, x0:x1] = patch
+    shift = np.array([[1.0, 0, -12], [0, 1, 0], [0, 0, 1]])
+    still, inside, scene = stillness_map(this, other, shift, 3, 25.0, 4)
+    occluder = np.zeros((H, W), bool)
+    occluder[y0:y1, x0:x1] = True
+    ring = cv2.dilate(occluder.astype(np.uint8), np.ones((9, 9), np.uint8)) > 0
+    ring &= ~occluder & inside
+    interior = cv2.erode(occluder.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    far = inside & ~occluder & ~(cv2.dilate(ring.astype(np.uint8), np.ones((9, 9), np.uint8)) > 0)
+    assert still[occluder].mean() > 0.2 and still[far].mean() < 0.02
+    assert scene[interior].max() == 0
+    assert scene[ring].mean() > 0.3  # the 4 px envelope alone would call the ring still
+    assert scene[far].mean() > 0.5
+
+
 def test_one_image_gets_an_empty_mask_and_a_warning(tmp_path):
     sequence, _ = write_sequence(tmp_path / "images", 1)
     seg = GeometrySegmenter()

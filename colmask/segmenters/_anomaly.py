@@ -133,8 +133,8 @@ def _envelope_residual(a: np.ndarray, b: np.ndarray, box: int, slack: int) -> np
 
 def stillness_map(
     image: np.ndarray, other: np.ndarray, H: np.ndarray, box: int, contrast: float, slack: int,
-    other_valid: np.ndarray | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
+    other_valid: np.ndarray | None = None, scene_fit: float = 10.0, scene_slack: int = 1,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Photometric two-hypothesis test of "this pixel did not move", and where it is defined.
 
     image, other: [h x w x 3] uint8 working-size frames; H: this -> other, work px.
@@ -144,8 +144,10 @@ def stillness_map(
     A pixel that rides with the camera fits the first far better; flat areas fit
     both and score 0, so texture-free ground never looks still. Returns the score
     clip((rH - r0) / contrast, 0, 1), 0 where H x falls outside ``other`` or its
-    invalid pixels (``other_valid`` False: its black frame border), and the
-    [h x w] bool map where it falls inside.
+    invalid pixels (``other_valid`` False: its black frame border), the [h x w] bool
+    map where it falls inside, and the converse scene score clip((r0 - rH) / contrast,
+    0, 1) with ``scene_slack`` px tolerance, where the dominant motion fits (rH <
+    ``scene_fit``), else 0: the pixel demonstrably moved with the scene.
     """
     h, w = image.shape[:2]
     gain = float(image.mean()) / max(float(other.mean()), 1e-3)  # exposure drift
@@ -160,4 +162,11 @@ def stillness_map(
     rh = _envelope_residual(image, warped, box, slack)
     score = np.clip((rh - r0) * (1.0 / contrast), 0.0, 1.0)
     score[~inside] = 0.0
-    return score.astype(np.float32), inside
+    # the converse, with a tight tolerance (the ``slack`` envelope would take a ground pixel
+    # beside a still cable for still): the scene's motion explains the colours, stillness not
+    if scene_slack != slack:
+        r0 = _envelope_residual(image, b, box, scene_slack)
+        rh = _envelope_residual(image, warped, box, scene_slack)
+    scene = np.where(rh < scene_fit, np.clip((r0 - rh) * (1.0 / contrast), 0.0, 1.0), 0.0)
+    scene[~inside] = 0.0
+    return score.astype(np.float32), inside, scene.astype(np.float32)

@@ -62,6 +62,9 @@ class GeometryOptions:
     still_box: int = 3  # px, residual window of the stillness test
     still_slack: int = 4  # px, occluder sway between compared frames that still counts as still
     still_contrast: float = 25.0  # RGB-sum residual gap that makes a pixel fully "still"
+    scene_fit: float = 10.0  # RGB-sum residual under which the scene's motion fits a pixel
+    scene_slack: int = 1  # px, tolerance of that scene test (tight: a pixel beside a cable)
+    scene_veto: float = 0.1  # scene score above which a pixel is never occluder (1 = off)
     anomaly_threshold: float = 0.35  # combined anomaly above which a pixel seeds a region ...
     grow_threshold: float = 0.12  # ... which grows over connected pixels above this
     blur_sigma: float = 1.0  # px, smoothing of the anomaly map before thresholding
@@ -213,7 +216,8 @@ class GeometrySegmenter(Segmenter):
         return H
 
     def _stillness(self, c: int, image: np.ndarray) -> list[np.ndarray]:
-        """The combined stillness score of frame c ([h x w] float32), or [] without motion.
+        """Frame c's combined stillness and scene scores ([h x w] float32 each), or [] without
+        motion.
 
         Two passes: a first estimate of the still region, then every comparison
         again with the pixels whose scene point is hidden behind that region in
@@ -222,16 +226,17 @@ class GeometrySegmenter(Segmenter):
         """
         o, po = self.options, self._prompt_options
         n = len(self._sequence)
-        scores, defined, homographies = [], [], []
+        scores, scenes, defined, homographies = [], [], [], []
         for k in range(max(0, c - o.still_offsets), min(n, c + o.still_offsets + 1)):
             H = None if k == c else self._homography(c, k)
             if H is None or _motion(H, self._work) < po.min_dominant_motion * self._scale:
                 continue  # a camera that did not move cannot tell still from scene
-            score, inside = _anomaly.stillness_map(
+            score, inside, scene = _anomaly.stillness_map(
                 image, self._image(k), H, o.still_box, o.still_contrast, o.still_slack,
-                other_valid=~self._border(k),
+                other_valid=~self._border(k), scene_fit=o.scene_fit, scene_slack=o.scene_slack,
             )
             scores.append(score)
+            scenes.append(scene)
             defined.append(inside)
             homographies.append(H)
         if not scores:
@@ -247,7 +252,7 @@ class GeometrySegmenter(Segmenter):
                     hidden, H, (w, h), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP
                 ) > 0
                 defined[j] = defined[j] & ~behind
-        return [_robust_top(scores, defined)]
+        return [_robust_top(scores, defined), _robust_top(scenes, defined)]
 
     def _warn(self, result: Segmentation, key: str) -> None:
         result.info.setdefault("warnings", []).append(key)
@@ -281,7 +286,13 @@ class GeometrySegmenter(Segmenter):
         anomaly = np.min(epi, axis=0) if epi else np.zeros(gray.shape, np.float32)
         if epi and o.edge_margin > 0:  # flow at the frame edge has no support on one side
             anomaly[_refine.near_edge(self._border(c), o.edge_margin * self._work[0])] = 0.0
+        # pixels that demonstrably moved with the scene never join an occluder: flow errors
+        # beside a still occluder, the ground between cable falls, closing and hole filling
+        scene = np.zeros(gray.shape, bool)
         if still:
+            if o.scene_veto < 1:
+                scene = still[1] > o.scene_veto
+                anomaly = np.where(scene, 0.0, anomaly)
             anomaly = np.maximum(anomaly, still[0])
         self._last_maps = (epi, still)  # for inspection (benchmarks, figures)
         self._last_outliers = prompts.outliers
@@ -289,14 +300,14 @@ class GeometrySegmenter(Segmenter):
             anomaly = cv2.GaussianBlur(anomaly, (0, 0), o.blur_sigma)
         candidate = _refine.hysteresis(anomaly, o.anomaly_threshold, o.grow_threshold)
         candidate = _refine.close(candidate, o.closing)
-        candidate &= ~self._border(c)
+        candidate &= ~self._border(c) & ~scene
         votes = po.min_votes if po.grid else 1
         radius = max(2.0, o.support_radius * po.cell_size * self._scale)
         if o.support:
             candidate = _refine.supported_regions(
                 candidate, prompts.outliers * self._scale, radius, votes
             )
-        mask = _refine.fill_holes(candidate, o.max_hole * candidate.size)
+        mask = _refine.fill_holes(candidate, o.max_hole * candidate.size) & ~scene
         result.occluder = cv2.resize(
             mask.astype(np.uint8), self._full[::-1], interpolation=cv2.INTER_NEAREST
         ).astype(bool)
