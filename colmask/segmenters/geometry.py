@@ -12,7 +12,9 @@ Per image (sequence order, as a stream with a lag of ``still_offsets`` frames):
    to ``still_offsets`` away, does "this pixel did not move" explain the
    colours better than the scene's motion H? Robustly combined over the
    comparisons, after a first pass has removed the pixels whose scene point
-   is hidden behind the occluder in the other frame;
+   is hidden behind the occluder in the other frame; with it the converse,
+   tight (1 px) scene score: pixels that demonstrably moved with the scene are
+   vetoed from every later step;
 4. regions (``_refine``): hysteresis on max(flow, stillness), a small closing,
    the frame border removed, and only regions that hold at least
    ``min_votes`` sparse outliers kept (the grid's vote test on whole regions;
@@ -60,7 +62,7 @@ class GeometryOptions:
     stationary_cue: bool = True  # second cue: photometric stillness test (docs/masks.md)
     still_offsets: int = 4  # frames either side compared with the zero-motion hypothesis
     still_box: int = 3  # px, residual window of the stillness test
-    still_slack: int = 4  # px, occluder sway between compared frames that still counts as still
+    still_slack: int = 3  # px, occluder sway between compared frames that still counts as still
     still_contrast: float = 25.0  # RGB-sum residual gap that makes a pixel fully "still"
     scene_fit: float = 10.0  # RGB-sum residual under which the scene's motion fits a pixel
     scene_slack: int = 1  # px, tolerance of that scene test (tight: a pixel beside a cable)
