@@ -7,6 +7,7 @@ of each ``REPORT/compare.json`` as Markdown.
 
     python benchmarks/bench_compare.py -o bench-compare
     python benchmarks/bench_compare.py -o bench-compare --scenes crane-easy --mvs-preset fast
+    python benchmarks/bench_compare.py -o bench-compare --sfm-preset calibrated  # true intrinsics
 
 Learned baselines (``yolo-box``, ``text-prompt``, ``geometry-sam2``,
 ``manual-sam2``) run only when their plugin is installed and ``--option``
@@ -22,6 +23,7 @@ import json
 import os
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 from colmask import plugins, synth
@@ -90,13 +92,18 @@ def main(argv: list[str] | None = None) -> int:
         if not (data / "gt" / "meta.json").is_file():
             synth.generate(data, preset=scene, seed=0, overwrite=True)
         report = args.out / scene
+        camera = []
+        if args.sfm_preset == "calibrated":  # the synthetic camera's true intrinsics
+            model, params = synth.calibration(data / "gt")
+            base = replace(base, camera_model=model, camera_params=params)
+            camera = [f"--camera-model {model} --camera-params {params}"]
         start = time.perf_counter()
         compare(data / "images", report, names, gt=data / "gt", ablation=args.ablation,
                 base=base, segmenter_options=options, overwrite=args.overwrite)
         wall = time.perf_counter() - start
         command = (f"colmask compare {data / 'images'} -o {report} --segmenters "
                    f"{','.join(names)} --gt {data / 'gt'} --sfm-preset {args.sfm_preset} "
-                   f"--mvs-preset {args.mvs_preset}"
+                   f"--mvs-preset {args.mvs_preset}" + "".join(f" {c}" for c in camera)
                    + (f" --ablation {args.ablation}" if args.ablation else ""))
         print_tables(scene, report, command)
         print(f"\nwall {wall:.1f} s (reused methods take none), load average after: "
