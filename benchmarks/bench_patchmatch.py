@@ -11,7 +11,8 @@ GT masks. The geometric pass reads the sources' GT depth as their photometric
 maps: the work done is the same, only the consistency values differ. One
 untimed run warms up (and, with ``--compile``, compiles); then the best of
 ``--repeat`` timed runs is printed with its CPU time. Accuracy is the share of
-valid pixels within 1 % of ``gt/depth``.
+valid pixels within 1 % of ``gt/depth``. ``PYTHONPATH=<checkout of another commit>``
+times that commit's code with the same harness.
 """
 
 from __future__ import annotations
@@ -52,7 +53,9 @@ def main() -> int:
     if not (seq / "gt" / "meta.json").is_file():
         generate(seq, preset=args.scene, seed=0, frames=args.frames, overwrite=True)
     ws_dir = workspace(seq, args.out / f"{args.scene}-{args.frames}" / "workspace")
-    options = replace(PRESETS[args.preset], compile=args.compile)
+    options = PRESETS[args.preset]
+    if args.compile:  # only named when asked: the script also times older commits
+        options = replace(options, compile=True)
     ws = read_workspace(ws_dir)
     view = ws.views[args.view]
     ranked = rank_sources(ws, view, ViewSelectionOptions(max_candidates=options.max_candidates,

@@ -334,8 +334,7 @@ class PatchMatch:
             else (ncc_cost, affine_grid)
         )
         self.anchor_window = torch.as_tensor(
-            window_offsets(options.anchor_radius, options.anchor_step),
-            device=self.device,
+            window_offsets(options.anchor_radius, options.anchor_step), device=self.device
         )
         # [S x 3] rows (1, dx, dy) of each window, for the affine warp
         self.window_basis, self.anchor_basis = (
