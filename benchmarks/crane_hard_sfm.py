@@ -26,6 +26,8 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
+from colmask import synth
+
 
 def umeyama(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
     """Similarity (s, R, t) minimising |s R src + t - dst|^2 over [N x 3] point pairs."""
@@ -43,10 +45,8 @@ def run_sfm(seq: Path, work: Path, masks: Path | None, threads: int) -> dict:
     work.mkdir(parents=True, exist_ok=True)
     database = work / "database.db"
     database.unlink(missing_ok=True)
-    fx, fy, cx, cy = meta["camera"]["params"]
     reader = pycolmap.ImageReaderOptions()
-    reader.camera_model = "PINHOLE"
-    reader.camera_params = f"{fx},{fy},{cx},{cy}"
+    reader.camera_model, reader.camera_params = synth.calibration(seq / "gt")
     if masks is not None:
         reader.mask_path = str(masks)
     extraction = pycolmap.FeatureExtractionOptions()
