@@ -75,7 +75,8 @@ def main() -> int:
     parser.add_argument("--size", help="WxH, default: the preset's")
     parser.add_argument("--presets", nargs="+", default=["fast"])
     parser.add_argument("--conditions", nargs="+", default=list(CONDITIONS), choices=CONDITIONS)
-    parser.add_argument("--threads", default="1", help="torch CPU threads for colmask mvs")
+    parser.add_argument("--threads", help="colmask mvs --threads (default: the backend's)")
+    parser.add_argument("--jobs", help="colmask mvs --jobs (default: the backend's)")
     parser.add_argument("--no-quality", action="store_true", help="speed only: skip fuse/eval")
     parser.add_argument("--compile", action="store_true", help="colmask mvs --compile")
     parser.add_argument(
@@ -116,7 +117,9 @@ def main() -> int:
             load0 = os.getloadavg()[0]
             cpu0 = os.times()
             mvs_s = colmask(
-                "mvs", str(ws), "--preset", preset, "--threads", args.threads, *masks, *rng,
+                "mvs", str(ws), "--preset", preset, *masks, *rng,
+                *(["--threads", args.threads] if args.threads else []),
+                *(["--jobs", args.jobs] if args.jobs else []),
                 *(["--compile"] if args.compile else []),
             )
             cpu1 = os.times()
@@ -127,7 +130,8 @@ def main() -> int:
                 "images": mvs["images"],
                 "preset": preset,
                 "condition": label,
-                "threads": args.threads,
+                "threads": mvs.get("threads"),
+                "jobs": mvs.get("jobs", 1),
                 "compile": args.compile,
                 "mvs_wall_s": round(mvs_s, 1),
                 "mvs_cpu_s": round(

@@ -209,7 +209,7 @@ def test_compiled_cost_matches_eager(plane):
     r = torch.rand(n, s, generator=gen) * 255
     r_c = r - (w * r).sum(1, keepdim=True)
     samples = r.T[:, :, None] + 20 * torch.randn(s, n, k, generator=gen)  # [S x N x K]
-    args = (w, w * r_c, (w * r_c * r_c).sum(1), samples)
+    args = (w.T.contiguous(), (w * r_c).T.contiguous(), (w * r_c * r_c).sum(1), samples)
     assert torch.allclose(_compiled(ncc_cost)(*args), ncc_cost(*args), atol=1e-4)
     cols = [torch.randn(n, k, 3, generator=gen) for _ in range(2)]
     num = torch.randn(n, k, 2, 3, generator=gen) + torch.tensor([0.0, 0.0, 3.0])
@@ -250,6 +250,62 @@ def test_rerun_skips_complete_images(mvs_done):
     before = path.stat().st_mtime_ns
     run(work, work / "masks", preset="fast")
     assert path.stat().st_mtime_ns == before
+
+
+def test_parallel_jobs_write_the_same_maps(mvs_done, tmp_path):
+    """Views matched two at a time (each seeded by its own index) give the one-job maps."""
+    work, gt = mvs_done
+    copy = tmp_path / "ws"
+    shutil.copytree(work, copy)
+    shutil.rmtree(copy / "stereo")
+    PatchMatchBackend(options=QUICK, jobs=2).run(copy, copy / "masks")
+    report = json.loads((copy / "mvs_report.json").read_text())
+    assert report["jobs"] == 2 and report["threads"] == 1
+    assert sorted(report["per_image"]) == sorted(v["name"] for v in gt["views"])
+    for v in gt["views"]:
+        for kind in ("photometric", "geometric"):
+            one = read_result(work, v["name"], kind)
+            two = read_result(copy, v["name"], kind)
+            assert np.array_equal(one.depth, two.depth) and np.array_equal(one.cost, two.cost)
+
+
+def test_bad_job_counts_are_refused():
+    with pytest.raises(ColmaskError, match="--jobs"):
+        PatchMatchBackend(jobs=0)
+    with pytest.raises(ColmaskError, match="--compile"):
+        PatchMatchBackend(jobs=2, compile=True)
+
+
+def test_busy_cores_sees_a_spinning_process():
+    import subprocess
+    import sys
+    import time
+
+    from colmask.dense.builtin import busy_cores
+
+    spinner = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        time.sleep(0.5)
+        assert busy_cores() >= 1
+    finally:
+        spinner.kill()
+        spinner.wait()
+
+
+def test_parallelism_follows_cores_and_load(monkeypatch):
+    import colmask.dense.builtin as builtin
+
+    cpu = torch.device("cpu")
+    monkeypatch.setattr(builtin, "cpu_cores", lambda: 2)
+    monkeypatch.setattr(builtin, "busy_cores", lambda: 0.0)
+    assert PatchMatchBackend()._parallelism(cpu) == (2, 1)
+    assert PatchMatchBackend(threads=2)._parallelism(cpu) == (1, 2)
+    assert PatchMatchBackend(jobs=3)._parallelism(cpu) == (3, 1)
+    assert PatchMatchBackend(compile=True)._parallelism(cpu) == (1, None)
+    monkeypatch.setattr(builtin, "busy_cores", lambda: 2.0)
+    with pytest.warns(UserWarning, match="other tasks"):
+        assert PatchMatchBackend()._parallelism(cpu) == (1, 1)
+    assert PatchMatchBackend(jobs=2)._parallelism(cpu) == (2, 1)  # asked for: no override
 
 
 def test_corrupt_existing_map_is_named(mvs_done, tmp_path):

@@ -38,7 +38,13 @@ def add_parser(subparsers) -> None:
         help="depth range in metres, instead of the sparse points' range",
     )
     parser.add_argument(
-        "--threads", type=int, help="CPU threads for torch (default: all; 1 on a busy machine)"
+        "--jobs", type=int,
+        help="views matched at once, each in its own thread (default on the CPU: one per core, "
+        "at most 4, each on 1 torch thread; 1 on CUDA, with --compile or on a busy machine)",
+    )
+    parser.add_argument(
+        "--threads", type=int,
+        help="torch CPU threads per job (default: 1 with several jobs, else torch's own)",
     )
     parser.add_argument(
         "--compile", action="store_true",
@@ -63,6 +69,7 @@ def run(args: argparse.Namespace) -> int:
         overwrite=args.overwrite,
         depth_range=args.depth_range,
         threads=args.threads,
+        jobs=args.jobs,
         compile=args.compile,
     )
     report_path = Path(args.dense) / "mvs_report.json"

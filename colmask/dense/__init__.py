@@ -20,14 +20,16 @@ def run(
     overwrite: bool = False,
     depth_range: tuple[float, float] | None = None,
     threads: int | None = None,
+    jobs: int | None = None,
     compile: bool = False,
 ) -> Path:
     """Depth and normal maps for every image of ``workspace``; returns ``workspace/stereo``.
 
     Images whose maps are already complete are skipped unless ``overwrite``.
     ``depth_range`` (m) replaces the range taken from the sparse points; ``threads``
-    sets torch's CPU threads (default: torch's own); ``compile`` asks the backend to
-    torch.compile its matching cost.
+    sets torch's CPU threads per job, ``jobs`` the views matched at once (default: the
+    backend's choice; the built-in one runs one view per core on the CPU); ``compile`` asks
+    the backend to torch.compile its matching cost.
     """
     from colmask import plugins
 
@@ -37,6 +39,8 @@ def run(
         options["depth_range"] = tuple(depth_range)
     if threads is not None:
         options["threads"] = threads
+    if jobs is not None:
+        options["jobs"] = jobs
     if compile:
         options["compile"] = True
     try:

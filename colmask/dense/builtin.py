@@ -8,15 +8,21 @@ normal maps it writes ``cost_maps/`` (aggregated NCC cost, 2 = none),
 ``confidence_maps/`` (1 - cost, clipped to [0, 1]) and ``weak_maps/``
 (1 = unreliable pixel, which fusion tests with APD's stricter threshold).
 Every file is written atomically; an image whose files all exist is skipped
-on a rerun unless ``overwrite``.
+on a rerun unless ``overwrite``. On the CPU, ``jobs`` reference views are
+matched at once, each in its own thread on one core (torch releases the GIL
+in its kernels): per image that is faster than spreading one image over the
+cores, whose kernels are too small to split well (docs/dense.md).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import os
+import threading
 import time
 import warnings
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
@@ -87,6 +93,47 @@ def _device(device: str):
     return torch.device(device)
 
 
+def cpu_cores() -> int:
+    """Cores this process may run on (the affinity mask, not the host's count)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def busy_cores(samples: int = 5, interval: float = 0.05) -> float:
+    """Tasks of other processes running now: the median over ``samples`` readings of the
+    runnable count in /proc/loadavg, less this reader. The load average would count this
+    run's own previous stages (SfM just used every core). Elsewhere: the load average."""
+    counts = []
+    for i in range(samples):
+        try:
+            with open("/proc/loadavg") as f:
+                counts.append(int(f.read().split()[3].split("/")[0]) - 1)
+        except (OSError, IndexError, ValueError):
+            return os.getloadavg()[0]
+        if i + 1 < samples:
+            time.sleep(interval)
+    return float(sorted(counts)[len(counts) // 2])
+
+
+def each(items: Sequence, fn: Callable, jobs: int, desc: str) -> Iterator[tuple[Any, Any]]:
+    """(item, fn(item)) for every item as each finishes, ``jobs`` at a time in threads, under a
+    progress bar. The first failure is raised and the items not yet started are dropped."""
+    if jobs <= 1 or len(items) <= 1:
+        for item in progress(items, desc=desc, total=len(items)):
+            yield item, fn(item)
+        return
+    with ThreadPoolExecutor(jobs, thread_name_prefix="colmask-mvs") as pool:
+        futures = {pool.submit(fn, item): item for item in items}
+        try:
+            for done in progress(as_completed(futures), desc=desc, total=len(futures)):
+                yield futures[done], done.result()
+        finally:
+            for future in futures:
+                future.cancel()
+
+
 def write_stereo_configs(ws: Workspace, names: list[str]) -> None:
     """``stereo/fusion.cfg`` and ``patch-match.cfg`` as image_undistorter writes them (if absent),
     so that COLMAP's stereo_fusion can read colmask's maps."""
@@ -113,6 +160,7 @@ class PatchMatchBackend(MVSBackend):
         overwrite: bool = False,
         options: PatchMatchOptions | None = None,
         threads: int | None = None,
+        jobs: int | None = None,
         compile: bool = False,
     ) -> None:
         if options is None:
@@ -123,32 +171,53 @@ class PatchMatchBackend(MVSBackend):
             options = PRESETS[preset]
         if compile:
             options = dataclasses.replace(options, compile=True)
+        if jobs is not None and jobs < 1:
+            raise ColmaskError(f"--jobs needs a positive count, got {jobs}")
+        if compile and jobs is not None and jobs > 1:
+            raise ColmaskError("--compile runs one job at a time (torch.compile is not "
+                               "thread-safe): drop --jobs or --compile")
         if depth_range is not None and not (0 < depth_range[0] < depth_range[1]):
             raise ColmaskError(
                 f"--depth-range needs 0 < MIN < MAX, got {depth_range[0]} {depth_range[1]}"
             )
         self.preset, self.options, self.device_name = preset, options, device
         self.fixed_range, self.overwrite = depth_range, overwrite
-        # torch's CPU threads; None = torch's default (all cores). On a machine shared with
-        # other jobs, 1 is much faster: idle-spinning worker threads starve each other
-        self.threads = threads
+        # torch's CPU threads per job and the jobs (views matched at once); None = chosen
+        # in run(): on the CPU one job per core with one thread each. On a machine shared
+        # with other work, 1 and 1: idle-spinning torch threads starve each other
+        self.threads, self.jobs = threads, jobs
+
+    def _parallelism(self, device) -> tuple[int, int | None]:
+        """(jobs, torch threads or None = leave torch's setting) for this run."""
+        cores = cpu_cores()
+        if device.type != "cpu":
+            return self.jobs or 1, self.threads
+        busy = busy_cores() if self.threads is None and self.jobs is None else 0
+        if busy >= cores:
+            # an oversubscribed machine: torch's spinning workers would starve each other
+            # (measured 10x slower with 2 threads than with 1 at load 10 on 2 cores)
+            warnings.warn(
+                f"{busy:.0f} other tasks running on {cores} cores: PatchMatch runs one view "
+                "on 1 CPU thread (--jobs N / --threads N to choose)",
+                stacklevel=3,
+            )
+            return 1, 1
+        if self.options.compile:
+            return 1, self.threads
+        if self.jobs is None:
+            jobs = 1 if self.threads is not None else min(cores, 4)
+        else:
+            jobs = self.jobs
+        return jobs, self.threads if self.threads is not None else (1 if jobs > 1 else None)
 
     def run(self, workspace: Path, masks_dir: Path | None = None) -> Path:
         import torch
 
         workspace = Path(workspace)
         device = _device(self.device_name)
-        if self.threads is not None:
-            torch.set_num_threads(max(1, int(self.threads)))
-        elif device.type == "cpu" and os.getloadavg()[0] >= (os.cpu_count() or 1):
-            # an oversubscribed machine: torch's spinning workers would starve each other
-            # (measured 10x slower with 2 threads than with 1 at load 10 on 2 cores)
-            torch.set_num_threads(1)
-            warnings.warn(
-                f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores: "
-                "PatchMatch uses 1 CPU thread (--threads N to choose)",
-                stacklevel=2,
-            )
+        jobs, threads = self._parallelism(device)
+        if threads is not None:
+            torch.set_num_threads(max(1, int(threads)))
         if device.type == "cuda":
             torch.cuda.reset_peak_memory_stats(device)
         timer = StageTimer()
@@ -187,64 +256,67 @@ class PatchMatchBackend(MVSBackend):
         for p in plan.values():
             p["sources"] = [i for i in p["sources"] if i in plan] or p["sources"]
 
-        pm = PatchMatch(o, device)
-        cache = FrameCache(ws, masks_dir, device, o.source_cache)
         per_image: dict[str, dict[str, Any]] = {}
         todo = [v for v in ws.views if v.index in plan]
+        local = threading.local()  # per job: its PatchMatch state and bounded caches
+
+        def worker():
+            if not hasattr(local, "pm"):
+                local.pm = PatchMatch(o, device)
+                local.cache = FrameCache(ws, masks_dir, device, o.source_cache)
+                local.depths = {}
+            return local
 
         def frames(view: View):
-            return [cache.get(view, s) for s in o.scales]
+            return [worker().cache.get(view, s) for s in o.scales]
 
         def full(view: View):
-            return None if o.scales[-1] == 1 else cache.get(view, 1)
+            return None if o.scales[-1] == 1 else worker().cache.get(view, 1)
 
-        with timer("photometric"):
-            for v in progress(todo, desc="mvs photometric", total=len(todo)):
-                if not self.overwrite and _complete(workspace, v.name, "photometric"):
-                    continue
-                start = time.perf_counter()
-                srcs = [frames(ws.views[i]) for i in plan[v.index]["sources"]]
-                res = pm.estimate(
-                    frames(v), srcs, plan[v.index]["range"], seed=v.index, full=full(v)
-                )
-                _write_result(workspace, v.name, "photometric", res)
-                per_image.setdefault(v.name, {})["photometric_s"] = round(
-                    time.perf_counter() - start, 3
-                )
+        def source_depth(i: int) -> np.ndarray | None:
+            depths = worker().depths
+            if i not in depths:
+                path = depth_map_path(workspace, ws.views[i].name, "photometric")
+                depths[i] = read_array(path) if path.is_file() else None
+                while len(depths) > o.source_cache:
+                    depths.pop(next(iter(depths)))
+            return depths[i]
 
-        depth_cache: dict[int, np.ndarray] = {}
-        with timer("geometric"):
-            for v in progress(todo, desc="mvs geometric", total=len(todo)):
-                if not self.overwrite and _complete(workspace, v.name, "geometric"):
-                    continue
-                start = time.perf_counter()
-                init = read_result(workspace, v.name, "photometric")
-                if o.geometric_iterations <= 0:
-                    _write_result(workspace, v.name, "geometric", init)
-                    continue
-                src_ids = plan[v.index]["sources"]
-                depths = []
-                for i in src_ids:
-                    if i not in depth_cache:
-                        path = depth_map_path(workspace, ws.views[i].name, "photometric")
-                        depth_cache[i] = read_array(path) if path.is_file() else None
-                        while len(depth_cache) > o.source_cache:
-                            depth_cache.pop(next(iter(depth_cache)))
-                    depths.append(depth_cache[i])
-                srcs = [frames(ws.views[i]) for i in src_ids]
-                res = pm.estimate(
-                    frames(v),
-                    srcs,
-                    plan[v.index]["range"],
-                    seed=v.index,
-                    init=init,
-                    source_depths=depths,
-                    full=full(v),
-                )
-                _write_result(workspace, v.name, "geometric", res)
-                per_image.setdefault(v.name, {})["geometric_s"] = round(
-                    time.perf_counter() - start, 3
-                )
+        def photometric(v: View) -> float:
+            start = time.perf_counter()
+            srcs = [frames(ws.views[i]) for i in plan[v.index]["sources"]]
+            res = worker().pm.estimate(
+                frames(v), srcs, plan[v.index]["range"], seed=v.index, full=full(v)
+            )
+            _write_result(workspace, v.name, "photometric", res)
+            return time.perf_counter() - start
+
+        def geometric(v: View) -> float:
+            start = time.perf_counter()
+            init = read_result(workspace, v.name, "photometric")
+            if o.geometric_iterations <= 0:
+                _write_result(workspace, v.name, "geometric", init)
+                return time.perf_counter() - start
+            src_ids = plan[v.index]["sources"]
+            res = worker().pm.estimate(
+                frames(v),
+                [frames(ws.views[i]) for i in src_ids],
+                plan[v.index]["range"],
+                seed=v.index,
+                init=init,
+                source_depths=[source_depth(i) for i in src_ids],
+                full=full(v),
+            )
+            _write_result(workspace, v.name, "geometric", res)
+            return time.perf_counter() - start
+
+        for kind, fn in (("photometric", photometric), ("geometric", geometric)):
+            pending = [
+                v for v in todo if self.overwrite or not _complete(workspace, v.name, kind)
+            ]
+            with timer(kind):
+                for v, seconds in each(pending, fn, jobs, f"mvs {kind}"):
+                    per_image.setdefault(v.name, {})[f"{kind}_s"] = round(seconds, 3)
 
         with timer("report"):
             write_stereo_configs(ws, [v.name for v in todo])
@@ -277,6 +349,7 @@ class PatchMatchBackend(MVSBackend):
             "preset": self.preset,
             "device": str(device),
             "threads": torch.get_num_threads() if device.type == "cpu" else None,
+            "jobs": jobs,
             "masks": str(masks_dir) if masks_dir is not None else None,
             "skipped": skipped,
             "size": [ws.views[0].width, ws.views[0].height],

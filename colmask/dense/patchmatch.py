@@ -46,7 +46,7 @@ class PatchMatchOptions:
     window_radius: int = 5  # px, strong support radius (Table A1: 5)
     window_step: int = 2  # px, strong support increment (Table A1: 2) -> offsets +-1, +-3, +-5
     sparse_window: bool = False  # keep every other window sample (checkerboard): half the cost
-    affine_window: bool = False  # first-order warp about each window centre (docs/dense.md)
+    affine_window: bool = True  # first-order warp per window; False: exact (docs/dense.md)
     compile: bool = False  # torch.compile the NCC and the affine grid (needs a C++ compiler)
     anchor_radius: int = 5  # px, weak-pixel anchor window radius (Table A1: 5)
     anchor_step: int = 5  # px, anchor window increment (Table A1: 5) -> 3 x 3 samples
@@ -81,7 +81,6 @@ PRESETS = {
         scales=(4, 2),
         iterations=(3, 2),
         sparse_window=True,
-        affine_window=True,
         refine_candidates=2,
         far_lines=(3, 7, 11, 15, 19, 23),
         anchor_directions=4,
@@ -254,21 +253,20 @@ class _Reference:
 def ncc_cost(w: torch.Tensor, wr: torch.Tensor, var_r: torch.Tensor, s: torch.Tensor):
     """Bilateral-weighted NCC cost [N x K] in [0, 2] (2 = undefined).
 
-    w: [N x S] reference weights summing to 1; wr: [N x S] w times the reference samples
-    minus their weighted mean; var_r: [N] their weighted variance; s: [S x N x K] source
-    samples, sample-major, so that the weighted sums accumulate one sample at a time over
-    contiguous [N x K] planes. The samples are taken relative to the first one: variance and
-    covariance do not change, but the one-pass variance no longer cancels grey levels of
-    ~255^2 in float32 (a flat window's variance would be noise otherwise).
+    w: [S x N] reference weights summing to 1 over S; wr: [S x N] w times the reference
+    samples minus their weighted mean; var_r: [N] their weighted variance; s: [S x N x K]
+    source samples. All sample-major, so that the weighted sums accumulate one sample at a
+    time over contiguous [N x K] planes. The samples are taken relative to the first one:
+    variance and covariance do not change, but the one-pass variance no longer cancels grey
+    levels of ~255^2 in float32 (a flat window's variance would be noise otherwise).
     """
-    w_t, wr_t = w.T.contiguous(), wr.T.contiguous()  # [S x N]
     mean_s = torch.zeros(s.shape[1:], device=s.device)
     cov, sq = torch.zeros_like(mean_s), torch.zeros_like(mean_s)
     for j in range(len(s)):
         x = s[j] - s[0]
-        mean_s.addcmul_(x, w_t[j, :, None])
-        cov.addcmul_(x, wr_t[j, :, None])
-        sq.addcmul_(x * x, w_t[j, :, None])
+        mean_s.addcmul_(x, w[j, :, None])
+        cov.addcmul_(x, wr[j, :, None])
+        sq.addcmul_(x * x, w[j, :, None])
     var_s = sq - mean_s**2
     ok = (var_s > 1e-5) & (var_r[:, None] > 1e-5)
     ncc = cov / torch.sqrt((var_r[:, None] * var_s).clamp_min(1e-12))
@@ -285,9 +283,12 @@ def affine_grid(col0, col1, num, basis) -> torch.Tensor:
     n, k, c, _ = num.shape
     num = num.transpose(1, 2)  # [N x C x K x 3]: centres before hypotheses
     inv_z = num[..., 2:].clamp_min(1e-8).reciprocal()
-    g = num[..., :2] * inv_z  # [N x C x K x 2]
-    jx, jy = ((col[:, None, :, :2] - g * col[:, None, :, 2:]) * inv_z for col in (col0, col1))
-    grid = torch.mm(basis, torch.stack([g, jx, jy]).reshape(3, -1))  # [S x N*C*K*2]
+    terms = torch.empty(3, n, c, k, 2, device=num.device)  # g, J_x, J_y
+    g = torch.mul(num[..., :2], inv_z, out=terms[0])
+    for col, out in zip((col0, col1), terms[1:], strict=True):
+        torch.mul(torch.addcmul(col[:, None, :, :2], g, col[:, None, :, 2:], value=-1), inv_z,
+                  out=out)
+    grid = torch.mm(basis, terms.reshape(3, -1))  # [S x N*C*K*2]
     return grid.reshape(1, len(basis), n * c * k, 2)
 
 
@@ -492,19 +493,21 @@ class PatchMatch:
 
     def _window_stats(self, st: _Reference, which: str):
         """Reference side of the cost for every pixel, computed once per scale: bilateral
-        weights w [HW x S] (summing to 1), w times the samples minus their weighted mean
-        [HW x S] and the weighted variance [HW] of the ``centre`` or an ``anchor`` window."""
+        weights w [S x HW] (summing to 1 over S), w times the samples minus their weighted
+        mean [S x HW] and the weighted variance [HW] of the ``centre`` or an ``anchor``
+        window; sample-major as ``ncc_cost`` takes them."""
         if which not in st.windows:
             offsets = self.window if which == "centre" else self.anchor_window
             n = st.H * st.W
-            w = torch.empty(n, len(offsets), device=self.device)
+            w = torch.empty(len(offsets), n, device=self.device)
             wr, var = torch.empty_like(w), torch.empty(n, device=self.device)
             step = max(1, self.o.batch_elements // len(offsets))
             for start in range(0, n, step):
                 idx = torch.arange(start, min(start + step, n), device=self.device)
                 r, wb = self._ref_samples(st, idx, offsets, None)
                 rc = r - (wb * r).sum(-1, keepdim=True)
-                w[idx], wr[idx], var[idx] = wb, wb * rc, (wb * rc * rc).sum(-1).clamp_min(0)
+                w[:, idx], wr[:, idx] = wb.T, (wb * rc).T
+                var[idx] = (wb * rc * rc).sum(-1).clamp_min(0)
             st.windows[which] = (w, wr, var)
         return st.windows[which]
 
@@ -591,7 +594,7 @@ class PatchMatch:
 
         # reference side: the centre window, and for weak pixels with anchors, 3 x 3 anchor windows
         w_all, wr_all, var_all = self._window_stats(st, "centre")
-        w, wr, var_r = w_all[idx], wr_all[idx], var_all[idx]
+        w, wr, var_r = w_all[:, idx], wr_all[:, idx], var_all[idx]
         px, py = st.x[idx].float(), st.y[idx].float()
         pix = torch.stack([px, py, torch.ones_like(px)], 1)  # [N x 3]
         anchors = None
@@ -605,7 +608,7 @@ class PatchMatch:
             na, nw = anchors.shape[1], len(self.anchor_window)
             wa_all, wra_all, vara_all = self._window_stats(st, "anchor")
             fa = a.reshape(-1)  # [N*A] anchor pixels, pixel-major
-            wa, wra, var_a = wa_all[fa], wra_all[fa], vara_all[fa]
+            wa, wra, var_a = wa_all[:, fa], wra_all[:, fa], vara_all[fa]
             q_a = torch.stack([st.x[a], st.y[a], torch.ones_like(a)], -1).float()  # [N x A x 3]
         s0 = len(self.window)
         if not self.o.affine_window:  # offsets [S x N] of every sample from p, for the exact warp
