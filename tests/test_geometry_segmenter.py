@@ -88,6 +88,33 @@ def test_scene_score_marks_moved_ground_even_beside_a_still_occluder():
     assert scene[far].mean() > 0.5
 
 
+def test_colour_snap_moves_an_offset_boundary_onto_the_occluder():
+    """A cable-like dark bar over light, noisy ground, its mask 2 px too far right: the band
+    is re-decided by the local class colours; where the classes look alike, labels stay."""
+    from colmask.segmenters._refine import snap_to_colour
+
+    rng = np.random.default_rng(0)
+    image = np.clip(rng.normal(170, 12, (120, 160, 3)), 0, 255).astype(np.uint8)
+    truth = np.zeros((120, 160), bool)
+    truth[:, 70:78] = True
+    image[truth] = (40, 45, 50)
+    offset = np.roll(truth, 2, axis=1)
+    valid = np.ones_like(truth)
+    snapped = snap_to_colour(snap_to_colour(offset, image, valid, 2, 31), image, valid, 2, 31)
+    assert iou_masks(offset, truth) < 0.7 and iou_masks(snapped, truth) > 0.95
+    assert not snapped[~valid].any()
+    # the same bar in the ground's own colour: no evidence, the mask is kept as it was
+    flat = np.full_like(image, 170)
+    assert np.array_equal(snap_to_colour(offset, flat, valid, 2, 31), offset)
+    # invalid pixels (frame border, vetoed scene) never become occluder
+    valid[:, :75] = False
+    assert not snap_to_colour(offset, image, valid, 2, 31)[:, :75].any()
+
+
+def iou_masks(a: np.ndarray, b: np.ndarray) -> float:
+    return float((a & b).sum() / max((a | b).sum(), 1))
+
+
 def test_one_image_gets_an_empty_mask_and_a_warning(tmp_path):
     sequence, _ = write_sequence(tmp_path / "images", 1)
     seg = GeometrySegmenter()

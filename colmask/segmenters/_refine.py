@@ -92,3 +92,44 @@ def fill_holes(mask: np.ndarray, max_area: float) -> np.ndarray:
     small[edge] = False
     small[0] = False  # label 0 is the mask itself
     return mask | small[labels]
+
+
+def snap_to_colour(
+    mask: np.ndarray, image: np.ndarray, valid: np.ndarray, band: int, window: int,
+    margin: float = 4.0,
+) -> np.ndarray:
+    """Re-decide the pixels within ``band`` px of the mask's boundary by their colour.
+
+    The anomaly maps place an occluder's outline only to a few px: their residual
+    windows and the blur spread it, and a cable's own edges score weakly. Each band
+    pixel takes the class whose local mean colour is nearer to its own: the means of
+    the confident pixels of each class within ``window`` px (the mask eroded by 1 px;
+    the valid pixels farther than ``band`` + 1 px from it). A pixel keeps its label
+    where either class has almost no confident pixel nearby, or where the two
+    distances differ by no more than ``margin`` (RGB units: no colour evidence, such as
+    a cable over ground of its colour). image: [h x w x 3]; valid: [h x w] bool, the
+    pixels that may be occluder at all.
+    """
+    if band <= 0 or not mask.any():
+        return mask
+    u8 = mask.astype(np.uint8)
+
+    def disk(r: int) -> np.ndarray:
+        return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+
+    core_in = cv2.erode(u8, disk(1)) > 0
+    core_out = (cv2.dilate(u8, disk(band + 1)) == 0) & valid
+    ring = (cv2.dilate(u8, disk(band)) > 0) & ~core_in & valid
+    colour = image.astype(np.float32)
+    distance, share = [], []
+    for core in (core_in, core_out):
+        weight = cv2.blur(core.astype(np.float32), (window, window))
+        mean = cv2.blur(colour * core[..., None], (window, window))
+        mean /= np.maximum(weight, 1e-6)[..., None]
+        distance.append(np.linalg.norm(colour - mean, axis=2))
+        share.append(weight)
+    decided = ring & (share[0] > 0.02) & (share[1] > 0.02)
+    decided &= np.abs(distance[0] - distance[1]) > margin
+    out = mask & valid
+    out[decided] = (distance[0] < distance[1])[decided]
+    return out

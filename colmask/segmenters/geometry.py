@@ -18,7 +18,8 @@ Per image (sequence order, as a stream with a lag of ``still_offsets`` frames):
 4. regions (``_refine``): hysteresis on max(flow, stillness), a small closing,
    the frame border removed, and only regions that hold at least
    ``min_votes`` sparse outliers kept (the grid's vote test on whole regions;
-   no-grid: one outlier is enough); enclosed flat holes are filled;
+   no-grid: one outlier is enough); enclosed flat holes are filled; the
+   boundary band is re-decided by local colour, twice;
 5. frames whose pairs all failed take the nearest earlier (else later) mask:
    occluders that hang from the camera rig stay put in the image.
 
@@ -72,6 +73,9 @@ class GeometryOptions:
     blur_sigma: float = 1.0  # px, smoothing of the anomaly map before thresholding
     closing: int = 5  # px, closing diameter that bridges small gaps
     max_hole: float = 0.01  # fraction of the image: enclosed holes up to this are filled
+    snap_band: int = 2  # px, the boundary band re-decided by local colour (0 = off)
+    snap_window: int = 61  # px, window of the local class colours
+    snap_passes: int = 2  # the second pass follows the boundary the first one moved
     edge_margin: float = 0.02  # fraction of the width: no flow evidence this close to the edge
     support: bool = True  # keep only regions holding enough sparse outliers (the grid's test)
     support_radius: float = 1.0  # x grid cell: an outlier this close counts for a region
@@ -90,6 +94,7 @@ PRESETS: dict[str, GeometryOptions] = {
         prompts=PROMPT_PRESETS["fast"], work_size=480, match_size=640, match_features=1024,
         flow_preset="fast",
         still_offsets=3,
+        snap_window=45,
     ),
 }
 
@@ -310,6 +315,9 @@ class GeometrySegmenter(Segmenter):
                 candidate, prompts.outliers * self._scale, radius, votes
             )
         mask = _refine.fill_holes(candidate, o.max_hole * candidate.size) & ~scene
+        free = ~self._border(c) & ~scene
+        for _ in range(o.snap_passes):
+            mask = _refine.snap_to_colour(mask, image, free, o.snap_band, o.snap_window)
         result.occluder = cv2.resize(
             mask.astype(np.uint8), self._full[::-1], interpolation=cv2.INTER_NEAREST
         ).astype(bool)
