@@ -174,8 +174,37 @@ def test_overrides_and_refusal(tmp_path):
     assert len(list((out / "images").iterdir())) == 2
 
 
+def test_movers_cross_the_view_on_their_own():
+    """Traffic: each mover is in view at its own time, moves at its speed on the ground, and
+    adding traffic changes neither the camera path nor the hook (its own random stream)."""
+    from dataclasses import replace
+
+    from colmask.synth.occluders import movers
+
+    plain = build_world(PRESETS["crane-small"], seed=3)
+    options = replace(PRESETS["crane-small"], vehicles=2)
+    world = build_world(options, seed=3)
+    assert np.array_equal(world.path.rotation, plain.path.rotation)
+    assert np.array_equal(world.hook.sway_rad, plain.hook.sway_rad)
+    assert len(world.occluders(5).triangles) > len(plain.occluders(5).triangles)
+    t = world.traffic
+    for j in range(2):
+        frame = int(np.argmin(np.abs(world.path.time_s - t.t0_s[j])))
+        box = movers(t, float(t.t0_s[j]))[j]
+        centre = box.vertices.mean(0)
+        cam = world.path.rotation[frame] @ centre + world.path.translation[frame]
+        u, v = (world.k @ cam)[:2] / cam[2]
+        assert cam[2] > 0 and 0 <= u < options.width and 0 <= v < options.height
+        later = movers(t, float(t.t0_s[j]) + 10.0)[j].vertices.mean(0)
+        assert np.linalg.norm(later - centre) == pytest.approx(10.0 * t.speed_m_s[j])
+        assert later[2] == pytest.approx(centre[2])  # on the ground, not flying
+    assert options.vehicle_speed_m_s[0] <= t.speed_m_s.min() <= t.speed_m_s.max() <= 1.0
+
+
 def test_presets():
-    assert {"crane-small", "crane-easy", "crane-hard", "crane-paper"} <= set(PRESETS)
+    assert {"crane-small", "crane-easy", "crane-hard", "crane-paper", "crane-traffic"} <= set(
+        PRESETS
+    )
     with pytest.raises(FrozenInstanceError):
         PRESETS["crane-small"].frames = 3
     paper = PRESETS["crane-paper"]

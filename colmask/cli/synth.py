@@ -34,6 +34,7 @@ def add_parser(subparsers) -> None:
         "--preset", choices=list(PRESETS), default="crane-small",
         help="scene, camera and occluder settings (default: crane-small, 24 frames at "
         "320x180 for tests; crane-easy 60 at 640x360; crane-hard: weak temporal boundaries; "
+        "crane-traffic: crane-easy with vehicles and walkers moving on the ground; "
         "crane-paper: 308 at 1882x1056 like the paper's Scene B)",
     )
     parser.add_argument("--frames", type=int, help="number of frames (default: the preset's)")

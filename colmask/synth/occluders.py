@@ -1,10 +1,13 @@
-"""What hangs from the trolley: cable falls, hook block, hook, an optional load.
+"""What hangs from the trolley (cable falls, hook block, hook, an optional load) and what
+moves on the ground on its own (site vehicles and walkers).
 
 The sheave is fixed to the trolley (so to the camera), the hook block hangs a
 rope length below it as a pendulum, so everything here stays nearly still in
 the image while the ground moves: the failure mode the paper describes. The
 rope length follows the hoisting profile; sway follows the pendulum's own
-period at that length.
+period at that length. Vehicles and walkers cross the ground in straight
+lines at their own slow speed, each passing under the camera's view at its
+own time: they move between frames, unlike the scene and unlike the hook.
 """
 
 from __future__ import annotations
@@ -32,6 +35,62 @@ class HookState:
     rope_m: np.ndarray
     sway_rad: np.ndarray
     twist_rad: np.ndarray
+
+
+@dataclass(frozen=True)
+class Traffic:
+    """Per mover: start [M x 2] m (x, y) at its time t0_s [M], heading_rad [M], speed_m_s
+    [M], size_m [M x 3] (length, width, height) and material id [M]."""
+
+    start: np.ndarray
+    t0_s: np.ndarray
+    heading_rad: np.ndarray
+    speed_m_s: np.ndarray
+    size_m: np.ndarray
+    material: np.ndarray
+
+
+#: (length, width, height) m of a dumper and of a walker, and their materials
+_MOVERS = (((4.2, 2.0, 1.8), "hazard"), ((0.6, 0.5, 1.8), "label"))
+
+
+def traffic(options: SynthOptions, path: CameraPath, rng: np.random.Generator) -> Traffic:
+    """``options.vehicles`` movers, alternately dumpers and walkers, the j-th below the view
+    centre (within 8 m) at frame (j + 0.5) / M of the sequence, each on its own heading."""
+    m = options.vehicles
+    frames = ((np.arange(m) + 0.5) / max(m, 1) * len(path)).astype(int).clip(0, len(path) - 1)
+    ground = np.array([_view_centre(path, f) for f in frames]).reshape(m, 2)
+    start = ground + rng.uniform(-8.0, 8.0, (m, 2))
+    lo, hi = options.vehicle_speed_m_s
+    kinds = [_MOVERS[j % 2] for j in range(m)]
+    return Traffic(
+        start=start, t0_s=path.time_s[frames], heading_rad=rng.uniform(0, 2 * np.pi, m),
+        speed_m_s=rng.uniform(lo, hi, m), size_m=np.array([k[0] for k in kinds]).reshape(m, 3),
+        material=np.array([mat(k[1]) for k in kinds], np.int64),
+    )
+
+
+def _view_centre(path: CameraPath, frame: int) -> np.ndarray:
+    """(x, y) m where frame's optical axis meets the ground z = 0."""
+    axis = path.rotation[frame].T @ np.array([0.0, 0.0, 1.0])  # world direction of +z_cam
+    centre = path.centres[frame]
+    s = -centre[2] / axis[2] if axis[2] < -1e-6 else 0.0
+    return (centre + s * axis)[:2]
+
+
+def movers(state: Traffic, time_s: float) -> list[Mesh]:
+    """The movers at ``time_s``, standing on the ground."""
+    parts = []
+    for j in range(len(state.start)):
+        heading = state.heading_rad[j]
+        direction = np.array([np.cos(heading), np.sin(heading)])
+        xy = state.start[j] + direction * state.speed_m_s[j] * (time_s - state.t0_s[j])
+        c, s = np.cos(heading), np.sin(heading)
+        rotation = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        size = state.size_m[j]
+        parts.append(box((xy[0], xy[1], size[2] / 2), size, int(state.material[j]),
+                         rotation=rotation))
+    return parts
 
 
 def hook_motion(options: SynthOptions, path: CameraPath, rng: np.random.Generator) -> HookState:

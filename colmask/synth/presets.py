@@ -55,6 +55,8 @@ class SynthOptions:
     load_material: str = "wood"  # texture of the load
     second_cables: bool = False  # a second hoist line with its own small block
     timestamp: bool = False  # on-screen date/time overlay (part of the GT mask)
+    vehicles: int = 0  # site vehicles and walkers crossing the view on the ground (occluders)
+    vehicle_speed_m_s: tuple[float, float] = (0.2, 1.0)  # slow: nearly still between frames
     # --- image formation
     border_px: tuple[int, int] = (0, 0)  # black frame border, left/right and top/bottom
     border_corner_px: int = 0  # radius of the rounded corners of the valid area
@@ -91,6 +93,15 @@ PRESETS: dict[str, SynthOptions] = {
         hoist_cycles=0.0, sway_deg=0.2, hook_block_m=(1.4, 0.7, 1.6), hook_material="label",
         load="spreader", load_material="label", second_cables=True, timestamp=True,
         border_px=(10, 0), border_corner_px=24, scene_points=200000,
+    ),
+    # crane-easy with traffic: vehicles and walkers moving on the ground on their own, slowly
+    # enough to match between neighbouring frames at a wrong depth (floaters without masks)
+    "crane-traffic": SynthOptions(
+        frames=60, width=640, height=360, camera_height_m=40.0, slew_deg=(-10.0, 110.0),
+        trolley_m=(18.0, 42.0), trolley_cycles=1.0, buildings=6, containers=10, stacks=14,
+        roads=3, max_floors=4, rope_length_m=(10.0, 16.0), load="pallet",
+        border_px=(10, 0), border_corner_px=24, timestamp=True, scene_points=200000,
+        vehicles=12,
     ),
     # sized like the paper's Scene B (308 frames at 1882 x 1056): benchmarks only
     "crane-paper": SynthOptions(

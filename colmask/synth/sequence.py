@@ -29,8 +29,8 @@ from colmask.synth.ground_truth import (
     write_ply,
     write_sparse,
 )
-from colmask.synth.mesh import Mesh
-from colmask.synth.occluders import HookState, hook_motion, hook_rig
+from colmask.synth.mesh import Mesh, concat
+from colmask.synth.occluders import HookState, Traffic, hook_motion, hook_rig, movers, traffic
 from colmask.synth.presets import SynthOptions, resolve
 from colmask.synth.render import Renderer
 from colmask.synth.scene import Site, build_site
@@ -53,31 +53,37 @@ class World:
     path: CameraPath
     site: Site
     hook: HookState
+    traffic: Traffic
     bank: MaterialBank
     renderer: Renderer
     sample_rng: np.random.Generator  # ground-truth point sampling
     camera_rng: np.random.Generator  # exposure drift
 
     def occluders(self, frame: int) -> Mesh:
-        """The hook rig of ``frame`` in world coordinates."""
-        return hook_rig(self.options, self.path, self.hook, frame)
+        """The hook rig and the movers of ``frame`` in world coordinates."""
+        rig = hook_rig(self.options, self.path, self.hook, frame)
+        if not self.options.vehicles:
+            return rig
+        return concat([rig, *movers(self.traffic, float(self.path.time_s[frame]))])
 
 
 def build_world(options: SynthOptions, seed: int) -> World:
     """Poses, site, hook motion and renderer; independent random streams, so e.g. more
     frames change neither the site nor the texture noise."""
-    streams = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(6)]
-    path_rng, site_rng, hook_rng, noise_rng, sample_rng, camera_rng = streams
+    # a new stream goes last: the earlier ones, so every earlier preset, stay as they were
+    streams = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(7)]
+    path_rng, site_rng, hook_rng, noise_rng, sample_rng, camera_rng, traffic_rng = streams
     k = intrinsics(options)
     path = camera_path(options, path_rng)
     site = build_site(options, site_rng, ground_footprint(path, options))
     hook = hook_motion(options, path, hook_rng)
+    moving = traffic(options, path, traffic_rng)
     bank = material_bank(options.ground_contrast)
     xmin, ymin, xmax, ymax = site.extent
     noise = noise_field(noise_rng, max(xmax - xmin, ymax - ymin), NOISE_CELL_M)
     renderer = Renderer(site.mesh, bank, k, options.width, options.height, noise, (xmin, ymin),
                         NOISE_CELL_M, shadows=options.shadows)
-    return World(options, k, path, site, hook, bank, renderer, sample_rng, camera_rng)
+    return World(options, k, path, site, hook, moving, bank, renderer, sample_rng, camera_rng)
 
 
 def _albedo_srgb(bank, mesh, tri, bary, footprint_m: float) -> np.ndarray:
