@@ -6,7 +6,10 @@
 Every condition gets its own undistorted workspace of the synthetic sequence,
 built from the *true* model (gt/sparse), and its own ``colmask mvs`` /
 ``colmask fuse`` / ``colmask eval dense`` subprocess, so that each peak RSS
-is that run's alone. Masks are the ground-truth masks.
+is that run's alone. Masks are the ground-truth masks, or with ``--masks DIR``
+other masks of the same images (e.g. ``colmask masks`` output: the synthetic
+camera has no distortion, so the undistorted frame is the original one); they
+replace the dense-stage mask, the sparse-stage rows keep the clean range.
 
 The poses are the true ones, so the sparse stage enters the dense stage
 only through what its points decide: the depth range (and source ranking).
@@ -86,7 +89,12 @@ def main() -> int:
         metavar=("MIN", "MAX"),
         help="m, depth range standing in for an unmasked sparse model",
     )
+    parser.add_argument("--masks", type=Path, help="dense-stage masks (default: gt/masks)")
     parser.add_argument("--reuse", action="store_true", help="keep finished condition folders")
+    parser.add_argument(
+        "--reuse-depth", action="store_true",
+        help="keep finished conditions' depth maps and MVS timings; fuse and evaluate again",
+    )
     parser.add_argument("--first", type=int, help="use only the first N frames of the sequence")
     args = parser.parse_args()
 
@@ -103,99 +111,115 @@ def main() -> int:
     for preset in args.presets:
         for cond in args.conditions:
             label, sparse_mask, dense_mask = CONDITIONS[cond]
-            ws = args.out / tag / f"{preset}-{cond}"
+            suffix = f"-masks-{args.masks.name}" if args.masks else ""
+            ws = args.out / tag / f"{preset}-{cond}{suffix}"
             done = ws / "row.json"
             if args.reuse and done.is_file():
                 results.append(json.loads(done.read_text()))
                 print(done.read_text(), flush=True)
                 continue
-            if ws.exists():
-                shutil.rmtree(ws)
-            workspace(seq, ws, args.first)
-            masks = ["--masks", str(seq / "gt" / "masks")] if dense_mask else []
-            rng = [] if sparse_mask else ["--depth-range", *args.wide_range]
-            load0 = os.getloadavg()[0]
-            cpu0 = os.times()
-            mvs_s = colmask(
-                "mvs", str(ws), "--preset", preset, *masks, *rng,
-                *(["--threads", args.threads] if args.threads else []),
-                *(["--jobs", args.jobs] if args.jobs else []),
-                *(["--compile"] if args.compile else []),
-            )
-            cpu1 = os.times()
-            mvs = json.loads((ws / "mvs_report.json").read_text())
-            row = {
-                "scene": args.scene,
-                "size": mvs["size"],
-                "images": mvs["images"],
-                "preset": preset,
-                "condition": label,
-                "threads": mvs.get("threads"),
-                "jobs": mvs.get("jobs", 1),
-                "compile": args.compile,
-                "mvs_wall_s": round(mvs_s, 1),
-                "mvs_cpu_s": round(
-                    cpu1.children_user
-                    + cpu1.children_system
-                    - cpu0.children_user
-                    - cpu0.children_system,
-                    1,
-                ),
-                "mvs_s_per_image": round(mvs_s / mvs["images"], 2),
-                "mvs_cpu_s_per_image": None,
-                "mvs_peak_rss_mib": mvs["peak_rss_mib"],
-                "depth_points": mvs["points"],
-                "load_avg_start": round(load0, 2),
-                "load_avg_end": round(os.getloadavg()[0], 2),
-            }
-            row["mvs_cpu_s_per_image"] = round(row["mvs_cpu_s"] / mvs["images"], 2)
+            mask_dir = args.masks or seq / "gt" / "masks"
+            masks = ["--masks", str(mask_dir)] if dense_mask else []
+            if args.reuse_depth and done.is_file():
+                row = json.loads(done.read_text())
+            else:
+                row = run_mvs(args, seq, ws, preset, label, masks, sparse_mask, dense_mask)
+            row["masks"] = (args.masks.name if args.masks else "gt") if dense_mask else "-"
             if not args.no_quality:
-                cloud = ws / "fused.ply"
-                fmasks = masks
-                row["fuse_wall_s"] = round(colmask("fuse", str(ws), "-o", str(cloud), *fmasks), 1)
-                fuse = json.loads((ws / "fuse_report.json").read_text())
-                row["fused_points"] = fuse["points"]
-                row["fuse_peak_rss_mib"] = fuse["peak_rss_mib"]
-                colmask(
-                    "eval",
-                    "dense",
-                    str(cloud),
-                    str(seq / "gt" / "scene.ply"),
-                    "--occluder",
-                    str(seq / "gt" / "occluder.ply"),
-                    "--json",
-                    str(ws / "eval_dense.json"),
-                )
-                ev = json.loads((ws / "eval_dense.json").read_text())
-                mid = str(ev["middle_tolerance"])
-                row.update(
-                    middle_tolerance_m=ev["middle_tolerance"],
-                    accuracy=round(ev["accuracy"][mid], 4),
-                    completeness=round(ev["completeness"][mid], 4),
-                    f1=round(ev["f1"][mid], 4),
-                    f1_all={k: round(v, 4) for k, v in ev["f1"].items()},
-                    occluder_floaters=ev["occluder_floaters"],
-                    far_points=ev["far_points"],
-                )
+                row.update(quality(seq, ws, masks))
             results.append(row)
             done.write_text(json.dumps(row) + "\n")
             print(json.dumps(row), flush=True)
     (args.out / tag / "results.json").write_text(json.dumps(results, indent=2) + "\n")
-    print(
-        "\n| preset | condition | images | s/image (wall) | CPU s/image | peak RSS MiB | "
-        "points | acc | comp | F1 | occluder floaters | far points | load |"
+    print_table(results)
+    return 0
+
+
+def run_mvs(args, seq: Path, ws: Path, preset: str, label: str, masks: list[str],
+            sparse_mask: bool, dense_mask: bool) -> dict:
+    """A fresh workspace, ``colmask mvs`` on it; the row's speed and memory columns."""
+    if ws.exists():
+        shutil.rmtree(ws)
+    workspace(seq, ws, args.first)
+    rng = [] if sparse_mask else ["--depth-range", *args.wide_range]
+    load0 = os.getloadavg()[0]
+    cpu0 = os.times()
+    mvs_s = colmask(
+        "mvs", str(ws), "--preset", preset, *masks, *rng,
+        *(["--threads", args.threads] if args.threads else []),
+        *(["--jobs", args.jobs] if args.jobs else []),
+        *(["--compile"] if args.compile else []),
     )
-    print("|" + " --- |" * 13)
+    cpu1 = os.times()
+    mvs = json.loads((ws / "mvs_report.json").read_text())
+    cpu_s = (cpu1.children_user + cpu1.children_system
+             - cpu0.children_user - cpu0.children_system)
+    return {
+        "scene": args.scene,
+        "size": mvs["size"],
+        "images": mvs["images"],
+        "preset": preset,
+        "condition": label,
+        "threads": mvs.get("threads"),
+        "jobs": mvs.get("jobs", 1),
+        "compile": args.compile,
+        "mvs_wall_s": round(mvs_s, 1),
+        "mvs_cpu_s": round(cpu_s, 1),
+        "mvs_s_per_image": round(mvs_s / mvs["images"], 2),
+        "mvs_cpu_s_per_image": round(cpu_s / mvs["images"], 2),
+        "mvs_peak_rss_mib": mvs["peak_rss_mib"],
+        "depth_points": mvs["points"],
+        "load_avg_start": round(load0, 2),
+        "load_avg_end": round(os.getloadavg()[0], 2),
+    }
+
+
+def quality(seq: Path, ws: Path, masks: list[str]) -> dict:
+    """``colmask fuse`` and ``colmask eval dense`` (with the GT masks for the points fused
+    from occluder pixels); the row's quality columns."""
+    cloud = ws / "fused.ply"
+    fuse_s = colmask("fuse", str(ws), "-o", str(cloud), *masks, "--overwrite")
+    fuse = json.loads((ws / "fuse_report.json").read_text())
+    colmask(
+        "eval", "dense", str(cloud), str(seq / "gt" / "scene.ply"),
+        "--occluder", str(seq / "gt" / "occluder.ply"), "--masks", str(seq / "gt" / "masks"),
+        "--json", str(ws / "eval_dense.json"),
+    )
+    ev = json.loads((ws / "eval_dense.json").read_text())
+    mid = str(ev["middle_tolerance"])
+    return {
+        "fuse_wall_s": round(fuse_s, 1),
+        "fused_points": fuse["points"],
+        "fuse_peak_rss_mib": fuse["peak_rss_mib"],
+        "middle_tolerance_m": ev["middle_tolerance"],
+        "accuracy": round(ev["accuracy"][mid], 4),
+        "completeness": round(ev["completeness"][mid], 4),
+        "f1": round(ev["f1"][mid], 4),
+        "f1_all": {k: round(v, 4) for k, v in ev["f1"].items()},
+        "occluder_floaters": ev["occluder_floaters"],
+        "occluder_pixel_points": ev["occluder_pixel_points"],
+        "occluder_pixel_floaters": ev["occluder_pixel_floaters"],
+        "far_points": ev["far_points"],
+    }
+
+
+def print_table(results: list[dict]) -> None:
+    print(
+        "\n| preset | condition | dense masks | images | s/image (wall) | CPU s/image | "
+        "peak RSS MiB | points | acc | comp | F1 | occluder floaters (distance) | "
+        "occluder-pixel points / floaters | far points | load |"
+    )
+    print("|" + " --- |" * 15)
     for r in results:
         print(
-            f"| {r['preset']} | {r['condition']} | {r['images']} | {r['mvs_s_per_image']} | "
-            f"{r['mvs_cpu_s_per_image']} | {r['mvs_peak_rss_mib']} | "
-            f"{r.get('fused_points', '-')} | "
-            f"{r.get('accuracy', '-')} | {r.get('completeness', '-')} | {r.get('f1', '-')} | "
-            f"{r.get('occluder_floaters', '-')} | {r.get('far_points', '-')} | "
+            f"| {r['preset']} | {r['condition']} | {r.get('masks', 'gt')} | {r['images']} | "
+            f"{r['mvs_s_per_image']} | {r['mvs_cpu_s_per_image']} | {r['mvs_peak_rss_mib']} | "
+            f"{r.get('fused_points', '-')} | {r.get('accuracy', '-')} | "
+            f"{r.get('completeness', '-')} | {r.get('f1', '-')} | "
+            f"{r.get('occluder_floaters', '-')} | {r.get('occluder_pixel_points', '-')} / "
+            f"{r.get('occluder_pixel_floaters', '-')} | {r.get('far_points', '-')} | "
             f"{r['load_avg_start']}-{r['load_avg_end']} |"
         )
-    return 0
 
 
 if __name__ == "__main__":

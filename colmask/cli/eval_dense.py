@@ -1,4 +1,5 @@
-"""``colmask eval dense CLOUD.ply GT.ply [--occluder OCC.ply] [--tolerances ...] [--json FILE]``."""
+"""``colmask eval dense CLOUD.ply GT.ply [--occluder OCC.ply] [--masks DIR] [--tolerances ...]
+[--json FILE]``."""
 
 from __future__ import annotations
 
@@ -18,12 +19,15 @@ def add_parser(subparsers) -> None:
         "truth), completeness (ground-truth points within it of the cloud) and F1 per "
         "tolerance, in metres; with --occluder, the number of fused points on the occluders "
         "(within the middle tolerance of them, farther from the scene) and far from any "
-        "true surface. Definitions: colmask.evaluation.dense.",
+        "true surface; with --masks (ground-truth masks), the points fused from masked "
+        "pixels and those of them off the surface, read from the reference pixels colmask "
+        "fuse writes beside the cloud (CLOUD.ref.npz). Definitions: colmask.evaluation.dense.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     parser.add_argument("cloud", type=Path, help="fused point cloud (PLY)")
     parser.add_argument("gt", type=Path, help="ground-truth surface sample, e.g. gt/scene.ply")
     parser.add_argument("--occluder", type=Path, help="occluder sample, e.g. gt/occluder.ply")
+    parser.add_argument("--masks", type=Path, help="ground-truth masks, e.g. gt/masks")
     parser.add_argument(
         "--tolerances",
         type=float,
@@ -40,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
     from colmask.evaluation.dense import evaluate
     from colmask.files import write_json
 
-    result = evaluate(args.cloud, args.gt, args.occluder, args.tolerances)
+    result = evaluate(args.cloud, args.gt, args.occluder, args.tolerances, args.masks)
     print(f"points {result['points']}  gt_points {result['gt_points']}")
     print(f"{'tolerance_m':>12s} {'accuracy':>9s} {'complete':>9s} {'f1':>7s}")
     for row in result["per_tolerance"]:
@@ -51,6 +55,9 @@ def run(args: argparse.Namespace) -> int:
     if result["occluder_floaters"] is not None:
         print(f"occluder_floaters {result['occluder_floaters']}")
     print(f"far_points {result['far_points']}")
+    if "occluder_pixel_points" in result:
+        print(f"occluder_pixel_points {result['occluder_pixel_points']}")
+        print(f"occluder_pixel_floaters {result['occluder_pixel_floaters']}")
     if args.json is not None:
         write_json(args.json, result)
     return 0

@@ -10,6 +10,12 @@ for weak reference pixels, 0.30 otherwise). Kept points mark their
 supporting source pixels used, so one surface patch is fused once. Masked
 pixels are pre-marked used, as COLMAP's fusion does, so they never act as
 reference either.
+
+Beside the PLY, ``<cloud>.ref.npz`` records each point's reference pixel
+(``image`` index into ``names``, ``xy`` at depth-map resolution, ``map_size``
+and ``image_size`` per image as (w, h)): which image pixel a point came
+from, so that ``colmask eval dense --masks`` can count the points fused from
+occluder pixels.
 """
 
 from __future__ import annotations
@@ -28,7 +34,7 @@ from colmask.dense.views import ViewSelectionOptions, rank_sources
 from colmask.dense.workspace import View, read_workspace
 from colmask.depth_maps import depth_map_path, normal_map_path, read_array
 from colmask.errors import ColmaskError
-from colmask.files import refuse_existing_file, write_json
+from colmask.files import atomic_path, refuse_existing_file, write_json
 from colmask.mask_files import find_masks
 from colmask.progress import progress
 from colmask.report import StageTimer, peak_rss_mib
@@ -78,6 +84,11 @@ class _Maps:
         self.weak = read_array(weak_path) > 0.5 if weak_path.is_file() else np.zeros((h, w), bool)
         if self.weak.shape != (h, w):
             self.weak = np.zeros((h, w), bool)
+
+
+def reference_path(cloud: Path) -> Path:
+    """``<cloud>.ref.npz``: each fused point's reference image and pixel (module docstring)."""
+    return Path(cloud).with_suffix(".ref.npz")
 
 
 def fuse(
@@ -132,7 +143,8 @@ def fuse(
 
     # used[i]: pixels already fused or masked; kept for every view (bool, 1 byte per pixel)
     used: dict[int, np.ndarray] = {}
-    xyz_all, normal_all, rgb_all = [], [], []
+    xyz_all, normal_all, rgb_all, ref_all = [], [], [], []
+    map_size: dict[int, tuple[int, int]] = {}
     per_image = {}
     cos_max = np.cos(np.radians(o.max_normal_error_deg))
     with timer("fusion"):
@@ -197,11 +209,19 @@ def fuse(
             xyz_all.append(X[keep].astype(np.float32))
             normal_all.append(n_ref[keep].astype(np.float32))
             rgb_all.append(rgb[ys[keep], xs[keep]])
+            ref_all.append(np.stack([np.full(int(keep.sum()), have.index(view)), xs[keep],
+                                     ys[keep]], 1).astype(np.int32))
+            map_size[view.index] = (w, h)
             per_image[view.name] = {"candidates": int(len(z)), "fused": int(keep.sum())}
     with timer("write"):
         xyz = np.concatenate(xyz_all) if xyz_all else np.zeros((0, 3), np.float32)
         normals = np.concatenate(normal_all) if normal_all else np.zeros((0, 3), np.float32)
         rgb = np.concatenate(rgb_all) if rgb_all else np.zeros((0, 3), np.uint8)
+        refs = np.concatenate(ref_all) if ref_all else np.zeros((0, 3), np.int32)
+        with atomic_path(reference_path(out_ply), ".npz") as tmp:
+            np.savez(tmp, names=np.array([v.name for v in have]), image=refs[:, 0],
+                     xy=refs[:, 1:], image_size=np.array([(v.width, v.height) for v in have]),
+                     map_size=np.array([map_size[v.index] for v in have]))
         write_ply(out_ply, xyz, normals, rgb)
     report = {
         "images": len(have),

@@ -8,7 +8,16 @@
   sample (``gt/occluder.ply``, the occluders over the whole sequence) and
   farther than it from the scene: what the masks are there to remove;
 - far points: cloud points farther than the largest tolerance from both the
-  scene and the occluders (noise floating in empty space).
+  scene and the occluders (noise floating in empty space);
+- with the ground-truth masks and the cloud's reference pixels
+  (``<cloud>.ref.npz``, written by ``colmask fuse``): ``occluder_pixel_points``,
+  the points fused from a pixel that the mask marks invalid (an occluder, the
+  frame border), and ``occluder_pixel_floaters``, those of them farther than the
+  middle tolerance from the scene. The distance test alone cannot see floaters
+  of an occluder that moves on its own: they lie at a wrong depth along its
+  pixels' rays, near neither the scene nor the occluder's surface, and an
+  occluder moving on the ground sweeps a volume that noisy scene points fall
+  into.
 
 ETH3D also ignores cloud points in space its scanner did not observe; the
 synthetic ground truth observes everything the cameras see, so every point
@@ -81,20 +90,56 @@ def evaluate_points(
     return result
 
 
+def masked_references(refs: Path, masks_dir: Path) -> np.ndarray:
+    """[N] bool: the fused points whose reference pixel is invalid (0) in ``masks_dir``'s mask
+    of that image (``<image name>.png``, image resolution; the pixel scaled from the map's)."""
+    from colmask.mask_files import find_masks, read_mask
+
+    if not refs.is_file():
+        raise ColmaskError(f"{refs} not found: --masks needs the reference pixels that "
+                           "colmask fuse writes beside its cloud")
+    with np.load(refs) as data:
+        names, image, xy = [str(n) for n in data["names"]], data["image"], data["xy"]
+        image_size, map_size = data["image_size"], data["map_size"]
+    paths = find_masks(masks_dir, names)
+    invalid = np.zeros(len(image), bool)
+    for i, path in enumerate(paths):
+        sel = np.nonzero(image == i)[0]
+        if not len(sel):
+            continue
+        w, h = (int(v) for v in image_size[i])
+        valid = read_mask(path, size=(w, h))
+        scale = image_size[i] / map_size[i]
+        x = np.clip(((xy[sel, 0] + 0.5) * scale[0]).astype(int), 0, w - 1)
+        y = np.clip(((xy[sel, 1] + 0.5) * scale[1]).astype(int), 0, h - 1)
+        invalid[sel] = ~valid[y, x]
+    return invalid
+
+
 def evaluate(
     cloud: str | Path,
     gt: str | Path,
     occluder: str | Path | None = None,
     tolerances=DEFAULT_TOLERANCES,
+    masks: str | Path | None = None,
 ) -> dict[str, Any]:
-    """Metrics of the PLY ``cloud`` against the PLY ``gt`` (and the occluder PLY, if given)."""
+    """Metrics of the PLY ``cloud`` against the PLY ``gt`` (and the occluder PLY, if given;
+    with ``masks``, the ground-truth masks, the points fused from masked pixels)."""
+    points, scene = read_points(cloud), read_points(gt)
     result = evaluate_points(
-        read_points(cloud),
-        read_points(gt),
-        None if occluder is None else read_points(occluder),
-        tolerances,
+        points, scene, None if occluder is None else read_points(occluder), tolerances
     )
     result.update(
         cloud=str(cloud), gt=str(gt), occluder=None if occluder is None else str(occluder)
     )
+    if masks is not None:
+        from colmask.dense.fusion import reference_path
+
+        invalid = masked_references(reference_path(Path(cloud)), Path(masks))
+        if len(invalid) != len(points):
+            raise ColmaskError(f"{reference_path(Path(cloud))} holds {len(invalid)} points, "
+                               f"{cloud} {len(points)}: not the same fusion run")
+        off = cKDTree(scene).query(points[invalid])[0] > result["middle_tolerance"]
+        result.update(occluder_pixel_points=int(invalid.sum()),
+                      occluder_pixel_floaters=int(off.sum()), masks=str(masks))
     return result
