@@ -63,6 +63,34 @@ def test_floaters_are_counted():
     assert r0["occluder_floaters"] is None and r0["far_points"] == 3
 
 
+def test_points_from_masked_pixels_are_counted(tmp_path):
+    """Reference pixels (CLOUD.ref.npz) on a masked pixel count, off the surface as floaters;
+    a map at half the image size is scaled up to the mask's pixels."""
+    from colmask.dense.fusion import reference_path
+
+    gt = _save(tmp_path / "gt.ply", _grid())
+    cloud = np.array([[1.0, 1.0, 0.0], [1.0, 1.0, 3.0], [0.5, 0.5, 3.0], [0.2, 0.2, 0.0]])
+    path = _save(tmp_path / "cloud.ply", cloud)
+    masks = tmp_path / "masks"
+    masks.mkdir()
+    mask = np.full((40, 60), 255, np.uint8)
+    mask[10:20, 30:40] = 0  # the occluder of image b
+    import cv2
+
+    cv2.imwrite(str(masks / "a.png.png"), np.full((40, 60), 255, np.uint8))
+    cv2.imwrite(str(masks / "b.png.png"), mask)
+    # points 0, 1 from b's masked pixels (map px (16, 7) -> image px (33, 15)), 2 from b's
+    # valid pixel, 3 from a
+    np.savez(reference_path(path), names=np.array(["a.png", "b.png"]), image=[1, 1, 1, 0],
+             xy=[[16, 7], [17, 8], [2, 2], [16, 7]], image_size=[[60, 40], [60, 40]],
+             map_size=[[30, 20], [30, 20]])
+    r = evaluate(path, gt, tolerances=(0.05, 0.1, 0.2), masks=masks)
+    assert r["occluder_pixel_points"] == 2 and r["occluder_pixel_floaters"] == 1
+    (tmp_path / "cloud.ref.npz").unlink()
+    with pytest.raises(ColmaskError, match="ref.npz"):
+        evaluate(path, gt, masks=masks)
+
+
 def test_empty_cloud_and_bad_tolerances():
     gt = _grid()
     r = evaluate_points(np.zeros((0, 3)), gt, tolerances=(0.1,))

@@ -67,6 +67,29 @@ def test_masked_pixels_are_neither_reference_nor_support(exact, tmp_path):
     assert inside.any()
 
 
+def test_reference_pixels_back_project_to_their_points(exact, tmp_path):
+    """CLOUD.ref.npz names each point's reference pixel; unmasked, some come from occluder
+    pixels (the exact maps give them the ground's depth), masked, none do."""
+    from colmask.dense.fusion import reference_path
+    from colmask.evaluation.dense import masked_references
+
+    root, gt = exact
+    out = fuse(root, tmp_path / "plain.ply")
+    xyz = read_points(out)
+    with np.load(reference_path(out)) as refs:
+        names, image, xy = list(refs["names"]), refs["image"], refs["xy"]
+    assert len(image) == len(xyz) and names == [v["name"] for v in gt["views"]]
+    for i, v in enumerate(gt["views"]):
+        sel = image == i
+        x, y = xy[sel, 0], xy[sel, 1]
+        rays = np.stack([x, y, np.ones_like(x)], 1) @ np.linalg.inv(v["K"]).T
+        world = (rays * v["depth"][y, x][:, None] - v["t"]) @ v["R"]
+        assert np.allclose(world, xyz[sel], atol=1e-3)
+    assert masked_references(reference_path(out), root / "masks").sum() > 0
+    masked = fuse(root, tmp_path / "masked.ply", masks_dir=root / "masks")
+    assert masked_references(reference_path(masked), root / "masks").sum() == 0
+
+
 def test_thresholds_are_applied(exact, tmp_path):
     root, gt = exact
     v = gt["views"][1]
