@@ -102,9 +102,9 @@ def cpu_cores() -> int:
 
 
 def busy_cores(samples: int = 5, interval: float = 0.05) -> float:
-    """Tasks of other processes running now: the median over ``samples`` readings of the
-    runnable count in /proc/loadavg, less this reader. The load average would count this
-    run's own previous stages (SfM just used every core). Elsewhere: the load average."""
+    """Threads running now besides this reader: the median over ``samples`` readings of the
+    runnable count in /proc/loadavg, less one. The load average would count this run's own
+    previous stages for a minute (SfM just used every core). Elsewhere: the load average."""
     counts = []
     for i in range(samples):
         try:

@@ -145,6 +145,7 @@ def fuse(
     used: dict[int, np.ndarray] = {}
     xyz_all, normal_all, rgb_all, ref_all = [], [], [], []
     map_size: dict[int, tuple[int, int]] = {}
+    position = {v.index: i for i, v in enumerate(have)}  # index into the sidecar's names
     per_image = {}
     cos_max = np.cos(np.radians(o.max_normal_error_deg))
     with timer("fusion"):
@@ -209,7 +210,7 @@ def fuse(
             xyz_all.append(X[keep].astype(np.float32))
             normal_all.append(n_ref[keep].astype(np.float32))
             rgb_all.append(rgb[ys[keep], xs[keep]])
-            ref_all.append(np.stack([np.full(int(keep.sum()), have.index(view)), xs[keep],
+            ref_all.append(np.stack([np.full(int(keep.sum()), position[view.index]), xs[keep],
                                      ys[keep]], 1).astype(np.int32))
             map_size[view.index] = (w, h)
             per_image[view.name] = {"candidates": int(len(z)), "fused": int(keep.sum())}
