@@ -1,6 +1,6 @@
 """Occluder-mask benchmark of the ``geometry`` segmenter (docs/benchmarks.md).
 
-    python benchmarks/bench_masks.py [--data DIR] [--datasets crane-easy,crane-hard]
+    python benchmarks/bench_masks.py [--data DIR] [--datasets crane-easy,crane-hard,crane-traffic]
 
 For every synthetic sequence (rendered once into ``--data``, seed 0) and every
 variant, runs the whole mask stage (``colmask.masks.generate``: segmenter,
@@ -136,7 +136,7 @@ def figure(images: Path, index: int, out: Path, context: int = 5) -> Path:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", type=Path, default=Path(tempfile.gettempdir()) / "colmask-bench")
-    parser.add_argument("--datasets", default="crane-easy,crane-hard")
+    parser.add_argument("--datasets", default="crane-easy,crane-hard,crane-traffic")
     parser.add_argument("--variants", default=",".join(VARIANTS))
     parser.add_argument("--speed-frames", type=int, default=8)
     parser.add_argument("--json", type=Path, help="also write every number here")
