@@ -135,9 +135,10 @@ def evaluate(
     if masks is not None:
         from colmask.dense.fusion import reference_path
 
-        invalid = masked_references(reference_path(Path(cloud)), Path(masks))
+        refs = reference_path(Path(cloud))
+        invalid = masked_references(refs, Path(masks))
         if len(invalid) != len(points):
-            raise ColmaskError(f"{reference_path(Path(cloud))} holds {len(invalid)} points, "
+            raise ColmaskError(f"{refs} holds {len(invalid)} points, "
                                f"{cloud} {len(points)}: not the same fusion run")
         off = cKDTree(scene).query(points[invalid])[0] > result["middle_tolerance"]
         result.update(occluder_pixel_points=int(invalid.sum()),

@@ -82,11 +82,9 @@ def movers(state: Traffic, time_s: float) -> list[Mesh]:
     """The movers at ``time_s``, standing on the ground."""
     parts = []
     for j in range(len(state.start)):
-        heading = state.heading_rad[j]
-        direction = np.array([np.cos(heading), np.sin(heading)])
-        xy = state.start[j] + direction * state.speed_m_s[j] * (time_s - state.t0_s[j])
-        c, s = np.cos(heading), np.sin(heading)
-        rotation = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        c, s = np.cos(state.heading_rad[j]), np.sin(state.heading_rad[j])
+        rotation = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])  # x along the heading
+        xy = state.start[j] + rotation[:2, 0] * state.speed_m_s[j] * (time_s - state.t0_s[j])
         size = state.size_m[j]
         parts.append(box((xy[0], xy[1], size[2] / 2), size, int(state.material[j]),
                          rotation=rotation))
