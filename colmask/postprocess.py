@@ -1,7 +1,8 @@
 """Mask post-processing from the paper (section 3.2.3, Tables A1 and A2).
 
 - the common border mask: pixels with max(R, G, B) <= 10 in *every* frame,
-  kept only where connected to the image boundary;
+  kept only where connected to the image boundary, and grown over the pixels
+  that are that dark in most frames (JPEG ringing);
 - degenerate-mask screening: empty, oversized and edge-dominated responses
   are rejected (definitions in ``docs/postprocessing.md``);
 - morphological clean-up: closing, opening, small-component removal, hole filling;
@@ -66,14 +67,9 @@ def border_candidates(image: np.ndarray, threshold: int = BORDER_THRESHOLD) -> n
 def boundary_connected(mask: np.ndarray) -> np.ndarray:
     """Keep only the 8-connected components of ``mask`` that touch the image boundary."""
     _check_mask(mask, "mask")
-    n, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
-    if n <= 1:
-        return mask.copy()
-    edge_labels = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
-    keep = np.zeros(n, bool)
-    keep[edge_labels] = True
-    keep[0] = False
-    return keep[labels]
+    edge = np.zeros_like(mask)
+    edge[[0, -1]] = edge[:, [0, -1]] = True
+    return _connected_to(mask, mask & edge)
 
 
 def common_border_mask(
@@ -81,22 +77,39 @@ def common_border_mask(
 ) -> np.ndarray:
     """The sequence-level border: [H x W] bool, True = border (invalid in every frame).
 
-    Intersection over all frames of the border candidates, restricted to
-    components connected to the image boundary, so that a dark object inside
-    the frame is never taken for border even when it is dark in every frame.
+    The paper's rule gives the seed: the border candidates of *every* frame,
+    restricted to components connected to the image boundary, so that a dark
+    object inside the frame is never taken for border even when it is dark in
+    every frame. The seed then grows over the pixels that are candidates in
+    more than half of the frames: JPEG ringing lifts the pixels next to a
+    black frame above the threshold in a few frames (docs/postprocessing.md).
     """
     common: np.ndarray | None = None
+    count: np.ndarray | None = None
+    frames = 0
     for image in images:
         dark = border_candidates(image, threshold)
         if common is None:
-            common = dark
+            common, count = dark.copy(), np.zeros(dark.shape, np.int32)
         elif dark.shape != common.shape:
             raise ValueError(f"frames differ in size: {dark.shape} vs {common.shape}")
         else:
             common &= dark
+        count += dark
+        frames += 1
     if common is None:
         raise ValueError("common_border_mask needs at least one image")
-    return boundary_connected(common)
+    seed = boundary_connected(common)
+    return _connected_to(count * 2 > frames, seed)
+
+
+def _connected_to(mask: np.ndarray, seed: np.ndarray) -> np.ndarray:
+    """The 8-connected components of ``mask`` | ``seed`` that hold a ``seed`` pixel."""
+    n, labels = cv2.connectedComponents((mask | seed).astype(np.uint8), connectivity=8)
+    keep = np.zeros(n, bool)
+    keep[labels[seed]] = True
+    keep[0] = False
+    return keep[labels]
 
 
 def _disk(diameter: int) -> np.ndarray:

@@ -88,6 +88,45 @@ def test_scene_score_marks_moved_ground_even_beside_a_still_occluder():
     assert scene[far].mean() > 0.5
 
 
+def test_scene_fit_map_fits_moved_and_flat_ground_not_a_still_patch():
+    """Where the dominant motion explains the colours, a flow anomaly proves nothing: on
+    textured ground that moved with the scene and on flat ground (the flow of a thin
+    occluder smears over it); a textured patch that stayed still does not fit."""
+    from colmask.segmenters._anomaly import scene_fit_map
+
+    ground, patch = texture(H, W + 40, 1), texture(60, 70, 3)[..., ::-1]
+    y0, y1, x0, x1 = PATCH[0], PATCH[0] + 60, PATCH[2], PATCH[2] + 70
+    this, other = ground[:, :W].copy(), ground[:, 12:W + 12].copy()  # scene shifts 12 px left
+    this[y0:y1, x0:x1] = other[y0:y1, x0:x1] = patch
+    this[20:60, 20:300] = 128  # a flat band of ground, moved with the scene
+    other[20:60, 8:288] = 128
+    shift = np.array([[1.0, 0, -12], [0, 1, 0], [0, 0, 1]])
+    fits = scene_fit_map(this, other, shift, 3, 1, 10.0)
+    assert fits[25:55, 30:280].all()
+    assert fits[100:220, 230:300].mean() > 0.95
+    assert fits[y0 + 3:y1 - 3, x0 + 3:x1 - 3].mean() < 0.1  # by chance, in its flat parts
+
+
+def test_a_wrong_homography_does_not_make_the_scene_still(tmp_path, monkeypatch):
+    """A step H that does not describe the scene's motion (as across a fast slew, where
+    few matches survive) explains the colours worse than no motion: comparisons through
+    it are dropped and counted, instead of marking the scene still."""
+    sequence, masks = write_sequence(tmp_path / "images", 8)
+    seg = GeometrySegmenter()
+    record = seg._record
+
+    def wrong_step(prompts):
+        record(prompts)
+        if prompts.index == 4:  # the scene moves 10 px left per frame; claim 25 px right
+            seg._step[4] = np.array([[1.0, 0, 25.0], [0, 1, 0], [0, 0, 1]])
+
+    monkeypatch.setattr(seg, "_record", wrong_step)
+    results = list(seg.segment(sequence))
+    assert seg.report()["still_comparisons"]["rejected"] > 0
+    assert np.mean([iou(r, masks[r.index]) for r in results]) > 0.7
+    assert max(r.occluder.mean() for r in results) < 3 * masks[0].mean()
+
+
 def test_colour_snap_moves_an_offset_boundary_onto_the_occluder():
     """A cable-like dark bar over light, noisy ground, its mask 2 px too far right: the band
     is re-decided by the local class colours; where the classes look alike, labels stay."""

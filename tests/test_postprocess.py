@@ -39,6 +39,26 @@ def test_border_is_an_intersection_over_the_sequence():
     assert not border[10:-10, 2:10].any() and border[:, :2].all()
 
 
+def test_border_grows_over_pixels_dark_in_most_frames():
+    frames = _frames(n=5, frame=3)
+    for k, image in enumerate(frames):  # JPEG ringing: a row next to the frame, bright
+        image[3, 3:-3] = 40 if k in (1, 3) else 8  # in 2 of 5 frames
+    frames[0][:, 3:5] = 3  # dark in 1 of 5 frames only: stays out
+    for k in range(3):  # dark in 3 of 5 frames, but away from the frame: stays out
+        frames[k][20:24, 20:24] = 0
+    border = pp.common_border_mask(frames)
+    assert border[3, 3:-3].all()
+    assert not border[10:-10, 3:5].any() and not border[20:24, 20:24].any()
+    assert border.sum() == 60 * 80 - 54 * 74 + 74
+
+
+def test_border_majority_needs_a_pixel_dark_in_every_frame():
+    frames = _frames(n=3)
+    for k in range(2):  # a dark patch on the edge in 2 of 3 frames: scene, not border
+        frames[k][0:6, 0:6] = 0
+    assert not pp.common_border_mask(frames).any()
+
+
 def test_border_threshold_is_max_rgb_at_most_10():
     img = np.full((10, 10, 3), 100, np.uint8)
     img[0] = (10, 10, 10)

@@ -6,6 +6,9 @@ to each neighbour is tested against the pair's dominant geometry:
 
 - epipolar term: the symmetric epipolar distance of (x, x + flow(x)) under F,
   ramped from ``epipolar_low`` to ``epipolar_high`` times the RANSAC threshold;
+- the flow counts only where the dominant motion does not explain the colours
+  (``scene_fit_map``): on flat ground both fit, and a thin occluder's flow
+  smeared over it would violate F;
 - stationary term (the second cue): the pixel moves less than
   ``stationary_fraction`` of the motion the dominant homography predicts
   there, where that prediction is at least ``min_dominant_motion`` px.
@@ -131,6 +134,26 @@ def _envelope_residual(a: np.ndarray, b: np.ndarray, box: int, slack: int) -> np
     return cv2.transform(blurred.astype(np.float32), _SUM)
 
 
+def _exposed_and_warped(
+    image: np.ndarray, other: np.ndarray, H: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """``other`` at ``image``'s exposure, as it is and sampled at H x (this -> other)."""
+    h, w = image.shape[:2]
+    gain = float(image.mean()) / max(float(other.mean()), 1e-3)  # exposure drift
+    b = cv2.convertScaleAbs(other, alpha=gain) if abs(gain - 1.0) > 0.01 else other
+    warped = cv2.warpPerspective(b, H, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+    return b, warped
+
+
+def scene_fit_map(
+    image: np.ndarray, other: np.ndarray, H: np.ndarray, box: int, slack: int, fit: float
+) -> np.ndarray:
+    """[h x w] bool: the dominant motion H (this -> other, work px) explains the colours,
+    their ``box`` px residual, ``slack`` px tolerant, is under ``fit``."""
+    _, warped = _exposed_and_warped(image, other, H)
+    return _envelope_residual(image, warped, box, slack) < fit
+
+
 def stillness_map(
     image: np.ndarray, other: np.ndarray, H: np.ndarray, box: int, contrast: float, slack: int,
     other_valid: np.ndarray | None = None, scene_fit: float = 10.0, scene_slack: int = 1,
@@ -150,9 +173,7 @@ def stillness_map(
     ``scene_fit``), else 0: the pixel demonstrably moved with the scene.
     """
     h, w = image.shape[:2]
-    gain = float(image.mean()) / max(float(other.mean()), 1e-3)  # exposure drift
-    b = cv2.convertScaleAbs(other, alpha=gain) if abs(gain - 1.0) > 0.01 else other
-    warped = cv2.warpPerspective(b, H, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+    b, warped = _exposed_and_warped(image, other, H)
     valid = np.ones((h, w), np.uint8) if other_valid is None else other_valid.astype(np.uint8)
     inside = cv2.warpPerspective(
         valid, H, (w, h),
@@ -170,3 +191,4 @@ def stillness_map(
     scene = np.where(rh < scene_fit, np.clip((r0 - rh) * (1.0 / contrast), 0.0, 1.0), 0.0)
     scene[~inside] = 0.0
     return score.astype(np.float32), inside, scene.astype(np.float32)
+

@@ -60,6 +60,7 @@ class GeometryOptions:
     epipolar_low: float = 1.0  # x RANSAC threshold: epipolar term starts rising here ...
     epipolar_high: float = 3.0  # ... and saturates here
     flow_contrast: float = 45.0  # RGB-sum residual above which a pixel's flow is not trusted
+    flow_scene_test: bool = True  # ... nor where the scene's motion fits the colours as well
     stationary_cue: bool = True  # second cue: photometric stillness test (docs/masks.md)
     still_offsets: int = 4  # frames either side compared with the zero-motion hypothesis
     still_box: int = 3  # px, residual window of the stillness test
@@ -138,6 +139,7 @@ class GeometrySegmenter(Segmenter):
         )
         self.warnings: Counter[str] = Counter()
         self.pairs: Counter[str] = Counter()
+        self.comparisons: Counter[str] = Counter()  # stillness comparisons used / rejected
 
     # --- the stream ------------------------------------------------------------------------
 
@@ -226,10 +228,14 @@ class GeometrySegmenter(Segmenter):
         """Frame c's combined stillness and scene scores ([h x w] float32 each), or [] without
         motion.
 
-        Two passes: a first estimate of the still region, then every comparison
-        again with the pixels whose scene point is hidden behind that region in
-        the other frame left out: they mismatch under the dominant motion because
-        of the occlusion, and would draw a ghost of the occluder beside it.
+        A comparison whose composed H explains the colours worse than no motion
+        at all (summed scene scores below summed stillness scores) is dropped: H
+        is wrong there, across a cut or a fast slew, and would mark the whole
+        scene still. Two passes: a first estimate of the still region, then every
+        comparison again with the pixels whose scene point is hidden behind that
+        region in the other frame left out: they mismatch under the dominant
+        motion because of the occlusion, and would draw a ghost of the occluder
+        beside it.
         """
         o, po = self.options, self._prompt_options
         n = len(self._sequence)
@@ -242,6 +248,10 @@ class GeometrySegmenter(Segmenter):
                 image, self._image(k), H, o.still_box, o.still_contrast, o.still_slack,
                 other_valid=~self._border(k), scene_fit=o.scene_fit, scene_slack=o.scene_slack,
             )
+            if float(scene.sum()) < float(score.sum()):
+                self.comparisons["rejected"] += 1
+                continue
+            self.comparisons["used"] += 1
             scores.append(score)
             scenes.append(scene)
             defined.append(inside)
@@ -276,10 +286,16 @@ class GeometrySegmenter(Segmenter):
             other = self._image(pair.other)
             flow = self._flow(gray, cv2.cvtColor(other, cv2.COLOR_RGB2GRAY))
             F = _anomaly.to_work(pair.F_this_to_other, self._scale, "F")
-            epi.append(_anomaly.epipolar_term(
+            term = _anomaly.epipolar_term(
                 image, other, flow, F, po.ransac_threshold * self._scale,
                 o.epipolar_low, o.epipolar_high, o.flow_contrast,
-            ))
+            )
+            H = self._homography(c, pair.other)
+            if o.flow_scene_test and H is not None:  # both fit: the flow proves nothing
+                term[_anomaly.scene_fit_map(
+                    image, other, H, o.still_box, o.scene_slack, o.scene_fit
+                )] = 0.0
+            epi.append(term)
         still = self._stillness(c, image) if o.stationary_cue else []
         geometry = any(p.ok for p in prompts.pairs)
         info: dict[str, Any] = {"geometry": geometry, "maps": len(epi) + len(still)}
@@ -325,7 +341,8 @@ class GeometrySegmenter(Segmenter):
         return result
 
     def report(self) -> dict[str, Any]:
-        return {"warnings": dict(self.warnings), "pairs": dict(self.pairs)}
+        return {"warnings": dict(self.warnings), "pairs": dict(self.pairs),
+                "still_comparisons": dict(self.comparisons)}
 
 
 def _robust_top(maps: list[np.ndarray], defined: list[np.ndarray]) -> np.ndarray:
