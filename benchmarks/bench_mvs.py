@@ -96,6 +96,8 @@ def main() -> int:
         help="keep finished conditions' depth maps and MVS timings; fuse and evaluate again",
     )
     parser.add_argument("--first", type=int, help="use only the first N frames of the sequence")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="PatchMatch base seed (colmask mvs --seed): the run-to-run spread")
     args = parser.parse_args()
 
     from colmask.synth import generate
@@ -112,6 +114,7 @@ def main() -> int:
         for cond in args.conditions:
             label, sparse_mask, dense_mask = CONDITIONS[cond]
             suffix = f"-masks-{args.masks.name}" if args.masks else ""
+            suffix += f"-seed{args.seed}" if args.seed else ""
             ws = args.out / tag / f"{preset}-{cond}{suffix}"
             done = ws / "row.json"
             if args.reuse and done.is_file():
@@ -149,6 +152,7 @@ def run_mvs(args, seq: Path, ws: Path, preset: str, label: str, masks: list[str]
         *(["--threads", args.threads] if args.threads else []),
         *(["--jobs", args.jobs] if args.jobs else []),
         *(["--compile"] if args.compile else []),
+        *(["--seed", str(args.seed)] if args.seed else []),
     )
     cpu1 = os.times()
     mvs = json.loads((ws / "mvs_report.json").read_text())
@@ -163,6 +167,7 @@ def run_mvs(args, seq: Path, ws: Path, preset: str, label: str, masks: list[str]
         "threads": mvs.get("threads"),
         "jobs": mvs.get("jobs", 1),
         "compile": args.compile,
+        "seed": args.seed,
         "mvs_wall_s": round(mvs_s, 1),
         "mvs_cpu_s": round(cpu_s, 1),
         "mvs_s_per_image": round(mvs_s / mvs["images"], 2),

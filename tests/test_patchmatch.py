@@ -269,6 +269,22 @@ def test_parallel_jobs_write_the_same_maps(mvs_done, tmp_path):
             assert np.array_equal(one.depth, two.depth) and np.array_equal(one.cost, two.cost)
 
 
+def test_another_seed_gives_other_maps_of_the_same_quality(mvs_done, tmp_path):
+    """``--seed`` moves every image's random stream: other maps, equally good ones."""
+    work, gt = mvs_done
+    copy = tmp_path / "ws"
+    shutil.copytree(work, copy)
+    shutil.rmtree(copy / "stereo")
+    PatchMatchBackend(options=QUICK, seed=7).run(copy, copy / "masks")
+    assert json.loads((copy / "mvs_report.json").read_text())["options"]["seed"] == 7
+    name = gt["views"][0]["name"]
+    one, other = read_result(work, name, "geometric"), read_result(copy, name, "geometric")
+    assert not np.array_equal(one.depth, other.depth)
+    both = (one.depth > 0) & (other.depth > 0)
+    assert both.mean() > 0.5
+    assert np.median(np.abs(one.depth[both] / other.depth[both] - 1)) < 0.01
+
+
 def test_bad_job_counts_are_refused():
     with pytest.raises(ColmaskError, match="--jobs"):
         PatchMatchBackend(jobs=0)

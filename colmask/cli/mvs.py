@@ -51,6 +51,11 @@ def add_parser(subparsers) -> None:
         help="torch.compile the matching cost: about 25%% faster on the CPU; needs a C++ "
         "compiler, and the first run compiles for about 40 s (later runs reuse torch's cache)",
     )
+    parser.add_argument(
+        "--seed", type=int,
+        help="base of the per-image random seeds (default 0; image i is seeded by SEED and i): "
+        "a run with another seed shows the run-to-run spread of the results",
+    )
     add_overwrite(parser)
     parser.set_defaults(func=run)
 
@@ -71,6 +76,7 @@ def run(args: argparse.Namespace) -> int:
         threads=args.threads,
         jobs=args.jobs,
         compile=args.compile,
+        seed=args.seed,
     )
     report_path = Path(args.dense) / "mvs_report.json"
     if report_path.is_file():

@@ -22,6 +22,7 @@ def run(
     threads: int | None = None,
     jobs: int | None = None,
     compile: bool = False,
+    seed: int | None = None,
 ) -> Path:
     """Depth and normal maps for every image of ``workspace``; returns ``workspace/stereo``.
 
@@ -29,7 +30,8 @@ def run(
     ``depth_range`` (m) replaces the range taken from the sparse points; ``threads``
     sets torch's CPU threads per job, ``jobs`` the views matched at once (default: the
     backend's choice; the built-in one runs one view per core on the CPU); ``compile`` asks
-    the backend to torch.compile its matching cost.
+    the backend to torch.compile its matching cost; ``seed`` is the base of the built-in
+    backend's per-image random seeds (another seed shows the run-to-run spread).
     """
     from colmask import plugins
 
@@ -43,6 +45,8 @@ def run(
         options["jobs"] = jobs
     if compile:
         options["compile"] = True
+    if seed is not None:
+        options["seed"] = seed
     try:
         instance = cls(**options)
     except TypeError as exc:

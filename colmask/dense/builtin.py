@@ -162,6 +162,7 @@ class PatchMatchBackend(MVSBackend):
         threads: int | None = None,
         jobs: int | None = None,
         compile: bool = False,
+        seed: int | None = None,
     ) -> None:
         if options is None:
             if preset not in PRESETS:
@@ -171,6 +172,8 @@ class PatchMatchBackend(MVSBackend):
             options = PRESETS[preset]
         if compile:
             options = dataclasses.replace(options, compile=True)
+        if seed is not None:  # the base of the per-image seeds (options.seed, 0 by default)
+            options = dataclasses.replace(options, seed=int(seed))
         if jobs is not None and jobs < 1:
             raise ColmaskError(f"--jobs needs a positive count, got {jobs}")
         if compile and jobs is not None and jobs > 1:
