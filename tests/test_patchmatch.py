@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -252,12 +253,17 @@ def test_rerun_skips_complete_images(mvs_done):
     assert path.stat().st_mtime_ns == before
 
 
+def _without_maps(work: Path, copy: Path) -> Path:
+    """A copy of the finished workspace ``work`` without its depth and normal maps."""
+    shutil.copytree(work, copy)
+    shutil.rmtree(copy / "stereo")
+    return copy
+
+
 def test_parallel_jobs_write_the_same_maps(mvs_done, tmp_path):
     """Views matched two at a time (each seeded by its own index) give the one-job maps."""
     work, gt = mvs_done
-    copy = tmp_path / "ws"
-    shutil.copytree(work, copy)
-    shutil.rmtree(copy / "stereo")
+    copy = _without_maps(work, tmp_path / "ws")
     PatchMatchBackend(options=QUICK, jobs=2).run(copy, copy / "masks")
     report = json.loads((copy / "mvs_report.json").read_text())
     assert report["jobs"] == 2 and report["threads"] == 1
@@ -272,9 +278,7 @@ def test_parallel_jobs_write_the_same_maps(mvs_done, tmp_path):
 def test_another_seed_gives_other_maps_of_the_same_quality(mvs_done, tmp_path):
     """``--seed`` moves every image's random stream: other maps, equally good ones."""
     work, gt = mvs_done
-    copy = tmp_path / "ws"
-    shutil.copytree(work, copy)
-    shutil.rmtree(copy / "stereo")
+    copy = _without_maps(work, tmp_path / "ws")
     PatchMatchBackend(options=QUICK, seed=7).run(copy, copy / "masks")
     assert json.loads((copy / "mvs_report.json").read_text())["options"]["seed"] == 7
     name = gt["views"][0]["name"]
