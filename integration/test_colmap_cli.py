@@ -112,8 +112,8 @@ def test_colmap_38_registers_the_masked_sequence(masked_workflow):
     result = evaluate(model_dir, crane / "gt" / "sparse")
     # COLMAP 3.8 is not repeatable here: with the same database its mapper is, but its CPU
     # matcher's raw matches differed for 117 of 179 pairs between two identical runs, and
-    # the extractor's image ids follow its threads. Over 11 runs the median centre error
-    # was 0.006-0.105 of the path length (it was < 0.05 in 7 of them)
+    # the extractor's image ids follow its threads. Over 8 runs the median centre error
+    # was 0.006-0.079 of the path length (under 0.05 in 4), and 0.105 once in CI
     assert result["center_error_rel"]["median"] < 0.15
 
 
