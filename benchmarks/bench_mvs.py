@@ -98,6 +98,7 @@ def main() -> int:
     parser.add_argument("--first", type=int, help="use only the first N frames of the sequence")
     parser.add_argument("--seed", type=int, default=0,
                         help="PatchMatch base seed (colmask mvs --seed): the run-to-run spread")
+    parser.add_argument("--mask-margin", help="colmask mvs / fuse --mask-margin (default theirs)")
     args = parser.parse_args()
 
     from colmask.synth import generate
@@ -115,6 +116,7 @@ def main() -> int:
             label, sparse_mask, dense_mask = CONDITIONS[cond]
             suffix = f"-masks-{args.masks.name}" if args.masks else ""
             suffix += f"-seed{args.seed}" if args.seed else ""
+            suffix += f"-margin{args.mask_margin}" if args.mask_margin is not None else ""
             ws = args.out / tag / f"{preset}-{cond}{suffix}"
             done = ws / "row.json"
             if args.reuse and done.is_file():
@@ -123,6 +125,8 @@ def main() -> int:
                 continue
             mask_dir = args.masks or seq / "gt" / "masks"
             masks = ["--masks", str(mask_dir)] if dense_mask else []
+            if dense_mask and args.mask_margin is not None:
+                masks += ["--mask-margin", args.mask_margin]
             if args.reuse_depth and done.is_file():
                 row = json.loads(done.read_text())
             else:
@@ -168,6 +172,7 @@ def run_mvs(args, seq: Path, ws: Path, preset: str, label: str, masks: list[str]
         "jobs": mvs.get("jobs", 1),
         "compile": args.compile,
         "seed": args.seed,
+        "mask_margin": mvs.get("mask_margin"),
         "mvs_wall_s": round(mvs_s, 1),
         "mvs_cpu_s": round(cpu_s, 1),
         "mvs_s_per_image": round(mvs_s / mvs["images"], 2),

@@ -40,6 +40,7 @@ def main() -> int:
 
     import torch
 
+    from colmask.dense.masks import DenseMasks
     from colmask.dense.patchmatch import PRESETS, FrameCache, PatchMatch
     from colmask.dense.views import ViewSelectionOptions, depth_range, rank_sources
     from colmask.dense.workspace import read_workspace
@@ -61,7 +62,8 @@ def main() -> int:
     ranked = rank_sources(ws, view, ViewSelectionOptions(max_candidates=options.max_candidates,
                                                          num_sources=options.num_sources))
     sources = [ws.views[i] for i, _ in ranked[: options.num_sources]]
-    cache = FrameCache(ws, seq / "gt" / "masks", torch.device("cpu"), options.source_cache)
+    masks = DenseMasks(ws, seq / "gt" / "masks")  # the default margin, as colmask mvs
+    cache = FrameCache(ws, masks, torch.device("cpu"), options.source_cache)
 
     def frames(v):
         return [cache.get(v, s) for s in options.scales]

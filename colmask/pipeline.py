@@ -46,6 +46,7 @@ class RunOptions:
     device: str = "cpu"  # cpu or cuda, for the MVS backend
     sparse_masks: bool = True  # feature + correspondence filtering in SfM (section 3.3)
     dense_masks: bool = True  # masked cost, anchors and fusion in MVS (section 3.4)
+    mask_margin: float | None = None  # dense-stage occluder growth (None: 3, docs/dense.md)
     camera_model: str | None = None  # e.g. PINHOLE; None = the preset's
     camera_params: str | None = None  # "fx,fy,cx,cy"; None = estimated
 
@@ -119,12 +120,12 @@ def run(
         if not finished(workspace, MVS_REPORT):
             dense.run(
                 workspace, dense_masks, backend=options.backend, preset=options.mvs_preset,
-                device=options.device,
+                device=options.device, mask_margin=options.mask_margin,
             )
     with timer("fusion"):
         cloud = work / CLOUD
         if not cloud.is_file():
-            fuse(workspace, cloud, masks_dir=dense_masks)
+            fuse(workspace, cloud, masks_dir=dense_masks, mask_margin=options.mask_margin)
 
     write_run_report(work, images, options, timer)
     finish_output(work)

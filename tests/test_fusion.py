@@ -90,6 +90,29 @@ def test_reference_pixels_back_project_to_their_points(exact, tmp_path):
     assert masked_references(reference_path(masked), root / "masks").sum() == 0
 
 
+def test_fusion_grows_the_occluders_as_the_depth_stage_does(exact, tmp_path):
+    """With a margin no point comes from a pixel that close to an occluder; with
+    --mask-margin 0 some do (the exact maps have depth there)."""
+    from colmask.dense.fusion import reference_path
+    from colmask.dense.masks import DenseMasks
+    from colmask.evaluation.dense import masked_references
+    from colmask.mask_files import write_mask
+
+    root, _ = exact
+    ws = read_workspace(root)
+    grown = tmp_path / "grown"
+    dense = DenseMasks(ws, root / "masks", margin=20)  # 3 px at 96 px wide
+    for view in ws.views:
+        write_mask(grown / f"{view.name}.png", dense.valid(view))
+    margin = fuse(root, tmp_path / "margin.ply", masks_dir=root / "masks", mask_margin=20)
+    exact_masks = fuse(root, tmp_path / "m0" / "exact.ply", masks_dir=root / "masks",
+                       mask_margin=0)
+    assert masked_references(reference_path(margin), grown).sum() == 0
+    assert masked_references(reference_path(exact_masks), grown).sum() > 0
+    report = json.loads((tmp_path / "fuse_report.json").read_text())
+    assert report["mask_margin"] == 20 and report["mask_margin_px"] == {"96x72": 3}
+
+
 def test_thresholds_are_applied(exact, tmp_path):
     root, gt = exact
     v = gt["views"][1]

@@ -15,6 +15,7 @@ import toy_dense_scene as toy
 from colmask.cli import main
 from colmask.dense import run
 from colmask.dense.builtin import PatchMatchBackend, read_result
+from colmask.dense.masks import MASK_MARGIN, DenseMasks
 from colmask.dense.patchmatch import (
     PRESETS,
     FrameCache,
@@ -35,6 +36,11 @@ from colmask.errors import ColmaskError
 QUICK = dataclasses.replace(
     PRESETS["fast"], scales=(2, 1), iterations=(2, 1), geometric_iterations=1
 )
+
+
+def _masks(ws, root):
+    """The toy scene's masks as drawn (no margin): these tests check the constraints exactly."""
+    return DenseMasks(ws, root / "masks", margin=0)
 
 
 def test_presets_follow_table_a1():
@@ -67,7 +73,7 @@ def plane(tmp_path_factory):
 def _estimate(root, view_index, options, masks=True):
     ws = read_workspace(root)
     view = ws.views[view_index]
-    cache = FrameCache(ws, root / "masks" if masks else None, torch.device("cpu"), 8)
+    cache = FrameCache(ws, _masks(ws, root) if masks else None, torch.device("cpu"), 8)
     sources = [i for i, _ in rank_sources(ws, view, ViewSelectionOptions())[: options.num_sources]]
     pm = PatchMatch(options, "cpu")
     frames = [cache.get(view, s) for s in options.scales]
@@ -115,7 +121,7 @@ def test_hypothesis_without_valid_source_is_rejected(plane, tmp_path):
 def test_anchors_are_strong_and_mask_valid(plane):
     root, _ = plane
     ws = read_workspace(root)
-    cache = FrameCache(ws, root / "masks", torch.device("cpu"), 4)
+    cache = FrameCache(ws, _masks(ws, root), torch.device("cpu"), 4)
     frame = cache.get(ws.views[1], 1)
     st = _Reference(frame, (3.0, 9.0), torch.device("cpu"))
     gen = torch.Generator().manual_seed(0)
@@ -134,7 +140,7 @@ def _ground_plane_warps(root, gt):
     """Source coordinates (px) of every paper-window sample of view 0's valid pixels under
     the true ground plane, by the exact homography and by ``affine_grid``: [V x S x N x 2]."""
     ws = read_workspace(root)
-    cache = FrameCache(ws, root / "masks", torch.device("cpu"), 8)
+    cache = FrameCache(ws, _masks(ws, root), torch.device("cpu"), 8)
     view = ws.views[0]
     sources = [i for i, _ in rank_sources(ws, view, ViewSelectionOptions())[:4]]
     pm = PatchMatch(PRESETS["paper"], "cpu")
@@ -236,9 +242,14 @@ def test_backend_writes_colmap_maps_and_report(mvs_done):
     for key in ("images", "seconds", "points", "peak_rss_mib", "skipped"):
         assert key in report
     assert report["images"] == 4 and report["points"] > 0
-    for v in gt["views"]:
+    assert report["mask_margin"] == MASK_MARGIN and report["mask_margin_px"] == {"128x96": 1}
+    ws = read_workspace(work)
+    grown = DenseMasks(ws, work / "masks")
+    for view, v in zip(ws.views, gt["views"], strict=True):
         depth = read_array(depth_map_path(work, v["name"]))
         assert depth.shape == (96, 128) and np.all(depth[v["occ"]] == 0)
+        band = ~grown.valid(view) & ~v["occ"]  # textured ground beside the bar: no depth either
+        assert band.sum() > 0 and np.all(depth[band] == 0)
         res = read_result(work, v["name"], "geometric")
         assert res.normal.shape == (96, 128, 3)
         assert (work / "stereo" / "confidence_maps" / f"{v['name']}.geometric.bin").is_file()
@@ -389,7 +400,7 @@ def test_cuda_matches_cpu(plane):
     view = ws.views[0]
     out = {}
     for device in ("cpu", "cuda"):
-        cache = FrameCache(ws, root / "masks", torch.device(device), 8)
+        cache = FrameCache(ws, _masks(ws, root), torch.device(device), 8)
         sources = [i for i, _ in rank_sources(ws, view, ViewSelectionOptions())[:4]]
         pm = PatchMatch(QUICK, device)
         frames = [cache.get(view, s) for s in QUICK.scales]

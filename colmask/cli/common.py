@@ -31,5 +31,15 @@ def add_preset(parser: argparse.ArgumentParser, presets, default: str = "paper")
     )
 
 
+def add_mask_margin(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--mask-margin", type=float, metavar="PX",
+        help="how far the dense stage grows each occluder of the masks, the frame border "
+        "excepted: px at a 640 px longest side, scaled with the image (default 3: 3 px at "
+        "640x360, 9 px at 1882x1056; 0 = the masks as they are, e.g. exact hand-made masks); "
+        "give mvs and fuse the same value",
+    )
+
+
 def add_json(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", type=Path, help="also write the metrics to this JSON file")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from colmask.cli.common import add_output
+from colmask.cli.common import add_mask_margin, add_output
 from colmask.errors import ColmaskError
 
 
@@ -72,6 +72,7 @@ def add_parser(subparsers) -> None:
     parser.add_argument("--device", default="cpu", help="cpu or cuda, for the MVS backend")
     parser.add_argument("--camera-model", help="COLMAP camera model (default: the preset's)")
     parser.add_argument("--camera-params", help="intrinsics, px, e.g. 'fx,fy,cx,cy'")
+    add_mask_margin(parser)
     parser.add_argument(
         "--option", action="append", default=[], metavar="SEGMENTER:KEY=VALUE",
         help="an option of one segmenter, repeatable (e.g. yolo-box:checkpoint=best.pt)",
@@ -92,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
     base = RunOptions(
         mask_preset=args.mask_preset, sfm_preset=args.sfm_preset, mvs_preset=args.mvs_preset,
         backend=args.backend, device=args.device, camera_model=args.camera_model,
-        camera_params=args.camera_params,
+        camera_params=args.camera_params, mask_margin=args.mask_margin,
     )
     report = compare(
         args.images, args.out, args.segmenters, gt=args.gt, ablation=args.ablation, base=base,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from colmask.cli.common import add_output, add_preset
+from colmask.cli.common import add_mask_margin, add_output, add_preset
 
 
 def add_parser(subparsers) -> None:
@@ -31,6 +31,7 @@ def add_parser(subparsers) -> None:
     parser.add_argument("--max-normal-error", type=float, help="deg (default 10)")
     parser.add_argument("--min-consistent", type=int, help="supporting source views (default 1)")
     parser.add_argument("--input-type", choices=("geometric", "photometric"), help="maps to fuse")
+    add_mask_margin(parser)
     parser.set_defaults(func=run)
 
 
@@ -50,7 +51,8 @@ def run(args: argparse.Namespace) -> int:
         PRESETS[args.preset], **{k: v for k, v in changes.items() if v is not None}
     )
     out = fuse(
-        args.dense, args.out, masks_dir=args.masks, options=options, overwrite=args.overwrite
+        args.dense, args.out, masks_dir=args.masks, options=options, overwrite=args.overwrite,
+        mask_margin=args.mask_margin,
     )
     print(f"fused cloud {out}; report {Path(out).parent / 'fuse_report.json'}")
     return 0

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from colmask.cli.common import add_overwrite, add_preset
+from colmask.cli.common import add_mask_margin, add_overwrite, add_preset
 
 
 def add_parser(subparsers) -> None:
@@ -56,6 +56,7 @@ def add_parser(subparsers) -> None:
         help="base of the per-image random seeds (default 0; image i is seeded by SEED and i): "
         "a run with another seed shows the run-to-run spread of the results",
     )
+    add_mask_margin(parser)
     add_overwrite(parser)
     parser.set_defaults(func=run)
 
@@ -77,6 +78,7 @@ def run(args: argparse.Namespace) -> int:
         jobs=args.jobs,
         compile=args.compile,
         seed=args.seed,
+        mask_margin=args.mask_margin,
     )
     report_path = Path(args.dense) / "mvs_report.json"
     if report_path.is_file():

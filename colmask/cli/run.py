@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from colmask.cli.common import add_output
+from colmask.cli.common import add_mask_margin, add_output
 from colmask.cli.masks import add_segmenter_args, segmenter_options
 
 
@@ -18,6 +18,7 @@ def add_run_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--backend", default="patchmatch", help="MVS backend (default: patchmatch)")
     parser.add_argument("--camera-model", help="COLMAP camera model, e.g. PINHOLE")
     parser.add_argument("--camera-params", help="known intrinsics, e.g. fx,fy,cx,cy")
+    add_mask_margin(parser)
 
 
 def add_parser(subparsers) -> None:
@@ -43,7 +44,7 @@ def run_options(args: argparse.Namespace, **overrides):
         segmenter=args.segmenter, segmenter_options=segmenter_options(args),
         mask_preset=args.preset, sfm_preset=args.sfm_preset, mvs_preset=args.mvs_preset,
         backend=args.backend, device=args.device or "cpu", camera_model=args.camera_model,
-        camera_params=args.camera_params,
+        camera_params=args.camera_params, mask_margin=args.mask_margin,
     )
     settings.update(overrides)
     return RunOptions(**settings)

@@ -23,6 +23,7 @@ def run(
     jobs: int | None = None,
     compile: bool = False,
     seed: int | None = None,
+    mask_margin: float | None = None,
 ) -> Path:
     """Depth and normal maps for every image of ``workspace``; returns ``workspace/stereo``.
 
@@ -31,7 +32,9 @@ def run(
     sets torch's CPU threads per job, ``jobs`` the views matched at once (default: the
     backend's choice; the built-in one runs one view per core on the CPU); ``compile`` asks
     the backend to torch.compile its matching cost; ``seed`` is the base of the built-in
-    backend's per-image random seeds (another seed shows the run-to-run spread).
+    backend's per-image random seeds (another seed shows the run-to-run spread);
+    ``mask_margin`` how far the built-in backend grows the masks' occluders, px at a
+    640 px longest side (default ``colmask.dense.masks.MASK_MARGIN``).
     """
     from colmask import plugins
 
@@ -47,6 +50,8 @@ def run(
         options["compile"] = True
     if seed is not None:
         options["seed"] = seed
+    if mask_margin is not None:
+        options["mask_margin"] = mask_margin
     try:
         instance = cls(**options)
     except TypeError as exc:

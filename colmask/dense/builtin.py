@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from colmask.dense.masks import MASK_MARGIN, DenseMasks
 from colmask.dense.patchmatch import PRESETS, DepthResult, FrameCache, PatchMatch, PatchMatchOptions
 from colmask.dense.views import ViewSelectionOptions, depth_range, rank_sources, require_points
 from colmask.dense.workspace import View, Workspace, read_workspace
@@ -36,7 +37,6 @@ from colmask.errors import ColmaskError
 from colmask.files import write_json, write_text
 from colmask.hookspecs import hookimpl
 from colmask.interfaces import MVSBackend
-from colmask.mask_files import find_masks
 from colmask.progress import progress
 from colmask.report import StageTimer, gpu_peak_mib, peak_rss_mib
 
@@ -163,6 +163,7 @@ class PatchMatchBackend(MVSBackend):
         jobs: int | None = None,
         compile: bool = False,
         seed: int | None = None,
+        mask_margin: float = MASK_MARGIN,
     ) -> None:
         if options is None:
             if preset not in PRESETS:
@@ -185,6 +186,7 @@ class PatchMatchBackend(MVSBackend):
             )
         self.preset, self.options, self.device_name = preset, options, device
         self.fixed_range, self.overwrite = depth_range, overwrite
+        self.mask_margin = mask_margin  # px at 640 the occluders grow by (colmask.dense.masks)
         # torch's CPU threads per job and the jobs (views matched at once); None = chosen
         # in run(): on the CPU one job per core with one thread each. On a machine shared
         # with other work, 1 and 1: idle-spinning torch threads starve each other
@@ -229,10 +231,10 @@ class PatchMatchBackend(MVSBackend):
             ws = read_workspace(workspace)
             if self.fixed_range is None:
                 require_points(ws)
-            if masks_dir is not None:
-                find_masks(masks_dir, [v.name for v in ws.views])  # every image has a mask
-                for v in ws.views:  # sizes (undistorted frame) checked before any work
-                    ws.read_valid(v, masks_dir)
+            masks = None
+            if masks_dir is not None:  # every image has a mask of its size, before any work
+                masks = DenseMasks(ws, masks_dir, self.mask_margin)
+                masks.check()
         selection = ViewSelectionOptions(max_candidates=o.max_candidates, num_sources=o.num_sources)
         plan: dict[int, dict[str, Any]] = {}
         skipped: list[dict[str, str]] = []
@@ -266,7 +268,7 @@ class PatchMatchBackend(MVSBackend):
         def worker():
             if not hasattr(local, "pm"):
                 local.pm = PatchMatch(o, device)
-                local.cache = FrameCache(ws, masks_dir, device, o.source_cache)
+                local.cache = FrameCache(ws, masks, device, o.source_cache)
                 local.depths = {}
             return local
 
@@ -353,7 +355,7 @@ class PatchMatchBackend(MVSBackend):
             "device": str(device),
             "threads": torch.get_num_threads() if device.type == "cpu" else None,
             "jobs": jobs,
-            "masks": str(masks_dir) if masks_dir is not None else None,
+            **(masks.report() if masks is not None else {"masks": None}),
             "skipped": skipped,
             "size": [ws.views[0].width, ws.views[0].height],
             "options": dataclasses.asdict(o),

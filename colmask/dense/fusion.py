@@ -29,13 +29,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from colmask.dense.masks import MASK_MARGIN, DenseMasks
 from colmask.dense.ply import write_ply
 from colmask.dense.views import ViewSelectionOptions, rank_sources
 from colmask.dense.workspace import View, read_workspace
 from colmask.depth_maps import depth_map_path, normal_map_path, read_array
 from colmask.errors import ColmaskError
 from colmask.files import atomic_path, refuse_existing_file, write_json
-from colmask.mask_files import find_masks
 from colmask.progress import progress
 from colmask.report import StageTimer, peak_rss_mib
 
@@ -60,7 +60,7 @@ PRESETS = {"paper": FusionOptions(), "fast": FusionOptions(num_sources=6)}
 class _Maps:
     """One view's maps at depth-map resolution, in world terms where fusion needs them."""
 
-    def __init__(self, ws, view: View, masks_dir, kind: str) -> None:
+    def __init__(self, ws, view: View, masks: DenseMasks | None, kind: str) -> None:
         self.view = view
         self.depth = read_array(depth_map_path(ws.root, view.name, kind))
         h, w = self.depth.shape
@@ -75,7 +75,7 @@ class _Maps:
         self.K = view.K.copy()
         self.K[0] *= sx
         self.K[1] *= sy
-        valid = ws.read_valid(view, masks_dir)
+        valid = masks.valid(view) if masks is not None else None
         if valid is not None and valid.shape != (h, w):
             # as COLMAP: box-filtered, masked only where no valid pixel is under the depth pixel
             valid = cv2.resize(valid.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA) > 0
@@ -97,11 +97,13 @@ def fuse(
     masks_dir: Path | None = None,
     options: FusionOptions | None = None,
     overwrite: bool = False,
+    mask_margin: float | None = None,
 ) -> Path:
     """Fuse ``workspace/stereo`` depth and normal maps into ``out_ply``; returns ``out_ply``.
 
     Writes ``fuse_report.json`` beside the PLY. ``masks_dir``: validity masks in
-    the undistorted frame, COLMAP naming (None = no mask constraint).
+    the undistorted frame, COLMAP naming (None = no mask constraint), their occluders
+    grown by ``mask_margin`` as in ``colmask mvs`` (None = ``MASK_MARGIN``).
     """
     o = options or FusionOptions()
     workspace, out_ply = Path(workspace), Path(out_ply)
@@ -109,8 +111,8 @@ def fuse(
     timer = StageTimer()
     with timer("read_model"):
         ws = read_workspace(workspace)
-        if masks_dir is not None:
-            find_masks(masks_dir, [v.name for v in ws.views])
+        margin = MASK_MARGIN if mask_margin is None else mask_margin
+        masks = DenseMasks(ws, masks_dir, margin) if masks_dir is not None else None
         have = [v for v in ws.views if depth_map_path(workspace, v.name, o.input_type).is_file()]
         missing = [v.name for v in ws.views if v not in have]
         if not have:
@@ -135,7 +137,7 @@ def fuse(
         if view.index in cache:
             cache.move_to_end(view.index)
             return cache[view.index]
-        m = _Maps(ws, view, masks_dir, o.input_type)
+        m = _Maps(ws, view, masks, o.input_type)
         cache[view.index] = m
         while len(cache) > o.map_cache:
             cache.popitem(last=False)
@@ -229,7 +231,7 @@ def fuse(
         "seconds": timer.as_dict(),
         "points": int(len(xyz)),
         "peak_rss_mib": peak_rss_mib(),
-        "masks": str(masks_dir) if masks_dir is not None else None,
+        **(masks.report() if masks is not None else {"masks": None}),
         "missing_depth_maps": missing,
         "options": dataclasses.asdict(o),
         "per_image": per_image,

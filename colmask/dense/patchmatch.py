@@ -30,6 +30,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from colmask.dense.masks import DenseMasks
 from colmask.dense.workspace import View, Workspace
 
 
@@ -134,8 +135,9 @@ def scaled_intrinsics(
 class FrameCache:
     """Decoded images per (view, scale), least recently used dropped past ``size``."""
 
-    def __init__(self, ws: Workspace, masks_dir, device: torch.device, size: int) -> None:
-        self.ws, self.masks_dir, self.device, self.size = ws, masks_dir, device, size
+    def __init__(self, ws: Workspace, masks: DenseMasks | None, device: torch.device,
+                 size: int) -> None:
+        self.ws, self.masks, self.device, self.size = ws, masks, device, size
         self._frames: OrderedDict[tuple[int, int], Frame] = OrderedDict()
         self._full: OrderedDict[int, tuple[np.ndarray, np.ndarray | None]] = OrderedDict()
 
@@ -145,7 +147,7 @@ class FrameCache:
             return self._full[view.index]
         rgb = self.ws.read_rgb(view)
         gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32)
-        valid = self.ws.read_valid(view, self.masks_dir)
+        valid = self.masks.valid(view) if self.masks is not None else None
         self._full[view.index] = (gray, valid)
         while len(self._full) > 2:
             self._full.popitem(last=False)
