@@ -80,6 +80,9 @@ def test_the_border_is_what_every_mask_marks_at_the_image_edge(tmp_path):
     }
     plain = DenseMasks(ws, folder, margin=0)
     assert (plain.valid(ws.views[0]) == masks[0]).all()
+    near = plain.near_occluder(ws.views[0], 20)  # 2 px: beside the cable and the blob only
+    assert near[5, 12] and near[5, 13] and not near[5, 14] and not near[5, 10]
+    assert near[31, 38] and not near[31, 37] and not near[3, 30] and not (near & ~masks[0]).any()
 
 
 def test_bad_margins_and_sizes_are_refused_before_any_work(tmp_path, capsys):

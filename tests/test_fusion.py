@@ -113,6 +113,35 @@ def test_fusion_grows_the_occluders_as_the_depth_stage_does(exact, tmp_path):
     assert report["mask_margin"] == 20 and report["mask_margin_px"] == {"96x72": 3}
 
 
+def test_points_near_an_occluder_need_more_sources(exact, tmp_path):
+    """--near-occluder: a point from within that distance of an occluder needs
+    near_occluder_consistent sources; asking for more views than exist empties the band
+    only. Bad values and a band without masks are refused."""
+    from colmask.dense.fusion import reference_path
+    from colmask.dense.masks import DenseMasks
+    from colmask.evaluation.dense import masked_references
+    from colmask.mask_files import write_mask
+
+    root, _ = exact
+    ws = read_workspace(root)
+    band = tmp_path / "band"
+    dense = DenseMasks(ws, root / "masks", margin=0)
+    for view in ws.views:  # 8 px at 96 px wide: the band marked invalid, to count refs in it
+        write_mask(band / f"{view.name}.png", ~dense.near_occluder(view, 53.4))
+    masks = dict(masks_dir=root / "masks", mask_margin=0)
+    plain = fuse(root, tmp_path / "p" / "plain.ply", **masks)
+    strict = fuse(root, tmp_path / "s" / "strict.ply", **masks, options=FusionOptions(
+        near_occluder=53.4, near_occluder_consistent=99))
+    assert masked_references(reference_path(plain), band).sum() > 0
+    assert masked_references(reference_path(strict), band).sum() == 0
+    assert 0 < len(read_points(strict)) < len(read_points(plain))
+    for bad in (FusionOptions(near_occluder=-1), FusionOptions(near_occluder_consistent=0)):
+        with pytest.raises(ColmaskError, match="near-occluder"):
+            fuse(root, tmp_path / "bad.ply", **masks, options=bad)
+    with pytest.raises(ColmaskError, match="needs --masks"):
+        fuse(root, tmp_path / "bad.ply", options=FusionOptions(near_occluder=10))
+
+
 def test_thresholds_are_applied(exact, tmp_path):
     root, gt = exact
     v = gt["views"][1]

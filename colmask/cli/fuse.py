@@ -32,6 +32,13 @@ def add_parser(subparsers) -> None:
     parser.add_argument("--min-consistent", type=int, help="supporting source views (default 1)")
     parser.add_argument("--input-type", choices=("geometric", "photometric"), help="maps to fuse")
     add_mask_margin(parser)
+    parser.add_argument(
+        "--near-occluder", type=float, metavar="PX",
+        help="points fused from within PX (at a 640 px longest side, scaled) of an occluder "
+        "need --near-occluder-consistent sources (default 0 = off: fewer floaters, less "
+        "completeness; docs/dense.md)",
+    )
+    parser.add_argument("--near-occluder-consistent", type=int, help="default 2")
     parser.set_defaults(func=run)
 
 
@@ -46,6 +53,8 @@ def run(args: argparse.Namespace) -> int:
         "max_normal_error_deg": args.max_normal_error,
         "min_consistent": args.min_consistent,
         "input_type": args.input_type,
+        "near_occluder": args.near_occluder,
+        "near_occluder_consistent": args.near_occluder_consistent,
     }
     options = dataclasses.replace(
         PRESETS[args.preset], **{k: v for k, v in changes.items() if v is not None}

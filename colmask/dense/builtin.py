@@ -234,7 +234,6 @@ class PatchMatchBackend(MVSBackend):
             masks = None
             if masks_dir is not None:  # every image has a mask of its size, before any work
                 masks = DenseMasks(ws, masks_dir, self.mask_margin)
-                masks.check()
         selection = ViewSelectionOptions(max_candidates=o.max_candidates, num_sources=o.num_sources)
         plan: dict[int, dict[str, Any]] = {}
         skipped: list[dict[str, str]] = []

@@ -52,6 +52,10 @@ class FusionOptions:
     num_sources: int = 10  # best-ranked views each reference is checked against
     input_type: str = "geometric"  # which maps to fuse (COLMAP: photometric / geometric)
     map_cache: int = 16  # source maps kept in memory (bounded)
+    # px at a 640 px longest side: a point fused from this close to an occluder needs
+    # near_occluder_consistent sources (0 = off; docs/dense.md, "Mask margin")
+    near_occluder: float = 0.0
+    near_occluder_consistent: int = 2
 
 
 PRESETS = {"paper": FusionOptions(), "fast": FusionOptions(num_sources=6)}
@@ -60,7 +64,8 @@ PRESETS = {"paper": FusionOptions(), "fast": FusionOptions(num_sources=6)}
 class _Maps:
     """One view's maps at depth-map resolution, in world terms where fusion needs them."""
 
-    def __init__(self, ws, view: View, masks: DenseMasks | None, kind: str) -> None:
+    def __init__(self, ws, view: View, masks: DenseMasks | None, kind: str,
+                 near_occluder: float = 0.0) -> None:
         self.view = view
         self.depth = read_array(depth_map_path(ws.root, view.name, kind))
         h, w = self.depth.shape
@@ -80,6 +85,10 @@ class _Maps:
             # as COLMAP: box-filtered, masked only where no valid pixel is under the depth pixel
             valid = cv2.resize(valid.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA) > 0
         self.valid = np.ones((h, w), bool) if valid is None else valid
+        self.near = np.zeros((h, w), bool)  # close to an occluder: needs more support
+        if masks is not None and near_occluder > 0:
+            near = masks.near_occluder(view, near_occluder).astype(np.uint8)
+            self.near = cv2.resize(near, (w, h), interpolation=cv2.INTER_NEAREST) > 0
         weak_path = ws.root / "stereo" / "weak_maps" / f"{view.name}.{kind}.bin"
         self.weak = read_array(weak_path) > 0.5 if weak_path.is_file() else np.zeros((h, w), bool)
         if self.weak.shape != (h, w):
@@ -112,6 +121,11 @@ def fuse(
     with timer("read_model"):
         ws = read_workspace(workspace)
         margin = MASK_MARGIN if mask_margin is None else mask_margin
+        if o.near_occluder < 0 or o.near_occluder_consistent < 1:
+            raise ColmaskError("--near-occluder needs 0 or more px and "
+                               "--near-occluder-consistent 1 or more views")
+        if o.near_occluder > 0 and masks_dir is None:
+            raise ColmaskError("--near-occluder needs --masks: it measures from their occluders")
         masks = DenseMasks(ws, masks_dir, margin) if masks_dir is not None else None
         have = [v for v in ws.views if depth_map_path(workspace, v.name, o.input_type).is_file()]
         missing = [v.name for v in ws.views if v not in have]
@@ -137,7 +151,7 @@ def fuse(
         if view.index in cache:
             cache.move_to_end(view.index)
             return cache[view.index]
-        m = _Maps(ws, view, masks, o.input_type)
+        m = _Maps(ws, view, masks, o.input_type, o.near_occluder)
         cache[view.index] = m
         while len(cache) > o.map_cache:
             cache.popitem(last=False)
@@ -196,7 +210,9 @@ def fuse(
                 count += good
                 dyn += np.where(good, np.exp(-(reproj + 200 * rel + 10 * np.arccos(cos))), 0)
                 support.append((j, good, vc, uc))
-            keep = count >= o.min_consistent
+            keep = (count >= o.min_consistent) & (
+                ~ref.near[ys, xs] | (count >= o.near_occluder_consistent)
+            )
             if o.dynamic:
                 factor = np.where(ref.weak[ys, xs], o.dynamic_weak, o.dynamic_strong)
                 keep &= dyn > factor * count

@@ -53,36 +53,37 @@ def grow_occluders(valid: np.ndarray, border: np.ndarray, margin: int) -> np.nda
 class DenseMasks:
     """Validity maps (True = valid) of a workspace's views from ``folder`` (undistorted
     frame, COLMAP naming), occluders grown by ``margin`` px at a ``MARGIN_SIDE`` px longest
-    side (:func:`margin_px`). Reads every mask once on construction when ``margin`` > 0
-    (the common border), so a wrong size fails early."""
+    side (:func:`margin_px`). Reads every mask once on construction (the common border),
+    so a missing mask or a wrong size fails before any long work."""
 
     def __init__(self, ws: Workspace, folder: str | Path, margin: float = MASK_MARGIN) -> None:
         if margin < 0:
             raise ColmaskError(f"--mask-margin needs 0 or more px, got {margin}")
         self.ws, self.folder, self.margin = ws, Path(folder), margin
         find_masks(self.folder, [v.name for v in ws.views])
-        self._borders: dict[tuple[int, int], np.ndarray] = {}
-        if self.margin:
-            common: dict[tuple[int, int], np.ndarray] = {}
-            for view in ws.views:
-                valid = ws.read_valid(view, self.folder)
-                size = (view.width, view.height)
-                common[size] = common[size] & ~valid if size in common else ~valid
-            self._borders = {s: postprocess.boundary_connected(c) for s, c in common.items()}
+        common: dict[tuple[int, int], np.ndarray] = {}
+        for view in ws.views:
+            valid = ws.read_valid(view, self.folder)
+            size = (view.width, view.height)
+            common[size] = common[size] & ~valid if size in common else ~valid
+        self._borders = {s: postprocess.boundary_connected(c) for s, c in common.items()}
 
     def valid(self, view: View) -> np.ndarray:
         """[H x W] bool validity map of ``view``, occluders grown."""
         valid = self.ws.read_valid(view, self.folder)
-        if not self.margin:
-            return valid
         size = (view.width, view.height)
         return grow_occluders(valid, self._borders[size], margin_px(self.margin, size))
 
-    def check(self) -> None:
-        """Read every view's mask (sizes in the undistorted frame) before any long work."""
-        if not self.margin:  # with a margin the constructor has read them all
-            for view in self.ws.views:
-                self.ws.read_valid(view, self.folder)
+    def near_occluder(self, view: View, distance: float) -> np.ndarray:
+        """[H x W] bool: the pixels within ``distance`` (px at MARGIN_SIDE, scaled) of an
+        occluder of ``view``'s mask as read, the occluder and the border excluded."""
+        valid = self.ws.read_valid(view, self.folder)
+        size = (view.width, view.height)
+        occluder = ~valid & ~self._borders[size]
+        if not occluder.any():
+            return np.zeros_like(valid)
+        dist = cv2.distanceTransform((~occluder).astype(np.uint8), cv2.DIST_L2, 5)
+        return valid & (dist <= margin_px(distance, size))
 
     def report(self) -> dict:
         """``mask_margin`` as given and ``mask_margin_px`` per image size ("WxH": px)."""
