@@ -80,14 +80,15 @@ class _Maps:
         self.K = view.K.copy()
         self.K[0] *= sx
         self.K[1] *= sy
-        valid = masks.valid(view) if masks is not None else None
+        read = masks.read(view) if masks is not None else None  # one read for both maps
+        valid = masks.valid(view, read) if masks is not None else None
         if valid is not None and valid.shape != (h, w):
             # as COLMAP: box-filtered, masked only where no valid pixel is under the depth pixel
             valid = cv2.resize(valid.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA) > 0
         self.valid = np.ones((h, w), bool) if valid is None else valid
         self.near = np.zeros((h, w), bool)  # close to an occluder: needs more support
         if masks is not None and near_occluder > 0:
-            near = masks.near_occluder(view, near_occluder).astype(np.uint8)
+            near = masks.near_occluder(view, near_occluder, read).astype(np.uint8)
             self.near = cv2.resize(near, (w, h), interpolation=cv2.INTER_NEAREST) > 0
         weak_path = ws.root / "stereo" / "weak_maps" / f"{view.name}.{kind}.bin"
         self.weak = read_array(weak_path) > 0.5 if weak_path.is_file() else np.zeros((h, w), bool)

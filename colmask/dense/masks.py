@@ -63,21 +63,28 @@ class DenseMasks:
         find_masks(self.folder, [v.name for v in ws.views])
         common: dict[tuple[int, int], np.ndarray] = {}
         for view in ws.views:
-            valid = ws.read_valid(view, self.folder)
+            valid = self.read(view)
             size = (view.width, view.height)
             common[size] = common[size] & ~valid if size in common else ~valid
         self._borders = {s: postprocess.boundary_connected(c) for s, c in common.items()}
 
-    def valid(self, view: View) -> np.ndarray:
-        """[H x W] bool validity map of ``view``, occluders grown."""
-        valid = self.ws.read_valid(view, self.folder)
+    def read(self, view: View) -> np.ndarray:
+        """[H x W] bool: ``view``'s mask as its file has it (True = valid)."""
+        return self.ws.read_valid(view, self.folder)
+
+    def valid(self, view: View, read: np.ndarray | None = None) -> np.ndarray:
+        """[H x W] bool validity map of ``view``, occluders grown; ``read``: its mask as
+        :meth:`read` returned it, when the caller has it already."""
+        valid = self.read(view) if read is None else read
         size = (view.width, view.height)
         return grow_occluders(valid, self._borders[size], margin_px(self.margin, size))
 
-    def near_occluder(self, view: View, distance: float) -> np.ndarray:
+    def near_occluder(
+        self, view: View, distance: float, read: np.ndarray | None = None
+    ) -> np.ndarray:
         """[H x W] bool: the pixels within ``distance`` (px at MARGIN_SIDE, scaled) of an
         occluder of ``view``'s mask as read, the occluder and the border excluded."""
-        valid = self.ws.read_valid(view, self.folder)
+        valid = self.read(view) if read is None else read
         size = (view.width, view.height)
         occluder = ~valid & ~self._borders[size]
         if not occluder.any():
