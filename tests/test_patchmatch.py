@@ -164,7 +164,8 @@ def _ground_plane_warps(root, gt):
         exact.append(num[..., :2] / num[..., 2:] * to_px)
         cols = [A[:, j] - b * mK[..., j, None] for j in (0, 1)]
         num_c = (pix @ A.T)[:, None, :] + b / depth[..., None]
-        affine.append(affine_grid(*cols, num_c[:, :, None], pm.window_basis)[0] * to_px)
+        cols, num_c = [col.transpose(0, 1) for col in cols], num_c.transpose(0, 1)[None]
+        affine.append(affine_grid(*cols, num_c, pm.window_basis)[0] * to_px)
     return torch.stack(exact), torch.stack(affine)
 
 
@@ -215,11 +216,11 @@ def test_compiled_cost_matches_eager(plane):
     w = w / w.sum(1, keepdim=True)
     r = torch.rand(n, s, generator=gen) * 255
     r_c = r - (w * r).sum(1, keepdim=True)
-    samples = r.T[:, :, None] + 20 * torch.randn(s, n, k, generator=gen)  # [S x N x K]
+    samples = r.T[:, None] + 20 * torch.randn(s, k, n, generator=gen)  # [S x K x N]
     args = (w.T.contiguous(), (w * r_c).T.contiguous(), (w * r_c * r_c).sum(1), samples)
     assert torch.allclose(_compiled(ncc_cost)(*args), ncc_cost(*args), atol=1e-4)
-    cols = [torch.randn(n, k, 3, generator=gen) for _ in range(2)]
-    num = torch.randn(n, k, 2, 3, generator=gen) + torch.tensor([0.0, 0.0, 3.0])
+    cols = [torch.randn(k, n, 3, generator=gen) for _ in range(2)]
+    num = torch.randn(2, k, n, 3, generator=gen) + torch.tensor([0.0, 0.0, 3.0])
     basis = PatchMatch(PRESETS["fast"]).window_basis
     grid = (*cols, num, basis)
     assert torch.allclose(_compiled(affine_grid)(*grid), affine_grid(*grid), atol=1e-5)

@@ -253,45 +253,47 @@ class _Reference:
 
 
 def ncc_cost(w: torch.Tensor, wr: torch.Tensor, var_r: torch.Tensor, s: torch.Tensor):
-    """Bilateral-weighted NCC cost [N x K] in [0, 2] (2 = undefined).
+    """Bilateral-weighted NCC cost [K x N] in [0, 2] (2 = undefined).
 
     w: [S x N] reference weights summing to 1 over S; wr: [S x N] w times the reference
-    samples minus their weighted mean; var_r: [N] their weighted variance; s: [S x N x K]
-    source samples. All sample-major, so that the weighted sums accumulate one sample at a
-    time over contiguous [N x K] planes. The samples are taken relative to the first one:
-    variance and covariance do not change, but the one-pass variance no longer cancels grey
-    levels of ~255^2 in float32 (a flat window's variance would be noise otherwise).
+    samples minus their weighted mean; var_r: [N] their weighted variance; s: [S x K x N]
+    source samples. Any leading batch dimensions of N broadcast alike (the anchor windows:
+    w [S x A x 1 x N], s [S x A x K x N]). Sample-major and pixel-minor, so that the
+    weighted sums accumulate one sample at a time over contiguous planes with the weights
+    running along them (twice as fast as pixel-major planes, whose weights broadcast over
+    short rows of K). The samples are taken relative to the first one: variance and
+    covariance do not change, but the one-pass variance no longer cancels grey levels of
+    ~255^2 in float32 (a flat window's variance would be noise otherwise).
     """
     mean_s = torch.zeros(s.shape[1:], device=s.device)
-    cov, sq = torch.zeros_like(mean_s), torch.zeros_like(mean_s)
-    for j in range(len(s)):
-        x = s[j] - s[0]
-        mean_s.addcmul_(x, w[j, :, None])
-        cov.addcmul_(x, wr[j, :, None])
-        sq.addcmul_(x * x, w[j, :, None])
+    cov, sq, x = torch.zeros_like(mean_s), torch.zeros_like(mean_s), torch.empty_like(mean_s)
+    for s_j, w_j, wr_j in zip(s.unbind(0), w.unbind(0), wr.unbind(0), strict=True):
+        torch.sub(s_j, s[0], out=x)
+        mean_s.addcmul_(x, w_j)
+        cov.addcmul_(x, wr_j)
+        sq.addcmul_(x.mul_(x), w_j)
     var_s = sq - mean_s**2
-    ok = (var_s > 1e-5) & (var_r[:, None] > 1e-5)
-    ncc = cov / torch.sqrt((var_r[:, None] * var_s).clamp_min(1e-12))
+    ok = (var_s > 1e-5) & (var_r > 1e-5)
+    ncc = cov / torch.sqrt((var_r * var_s).clamp_min(1e-12))
     return torch.where(ok, (1 - ncc).clamp(0, 2), torch.full_like(ncc, 2.0))
 
 
 def affine_grid(col0, col1, num, basis) -> torch.Tensor:
-    """grid_sample coordinates [1 x S x N*C*K x 2] of windows around C centres q per pixel,
+    """grid_sample coordinates [1 x S x C*K*N x 2] of windows around C centres q per pixel,
     through the homography H expanded to first order about each centre:
     ``g + dx J_x + dy J_y``, exact at the centre, for the offsets in ``basis`` [S x 3] (rows
     1, dx, dy). One matrix product instead of a perspective division per sample
-    (``affine_window``, docs/dense.md). col0, col1: H's first two columns [N x K x 3];
-    num: H q [N x K x C x 3], normalised source coordinates."""
-    n, k, c, _ = num.shape
-    num = num.transpose(1, 2)  # [N x C x K x 3]: centres before hypotheses
+    (``affine_window``, docs/dense.md). col0, col1: H's first two columns [K x N x 3];
+    num: H q [C x K x N x 3], normalised source coordinates; hypothesis-major and
+    pixel-minor throughout, as ``ncc_cost`` takes the samples."""
+    c, k, n, _ = num.shape
     inv_z = num[..., 2:].clamp_min(1e-8).reciprocal()
-    terms = torch.empty(3, n, c, k, 2, device=num.device)  # g, J_x, J_y
+    terms = torch.empty(3, c, k, n, 2, device=num.device)  # g, J_x, J_y
     g = torch.mul(num[..., :2], inv_z, out=terms[0])
     for col, out in zip((col0, col1), terms[1:], strict=True):
-        torch.mul(torch.addcmul(col[:, None, :, :2], g, col[:, None, :, 2:], value=-1), inv_z,
-                  out=out)
-    grid = torch.mm(basis, terms.reshape(3, -1))  # [S x N*C*K*2]
-    return grid.reshape(1, len(basis), n * c * k, 2)
+        torch.mul(torch.addcmul(col[..., :2], g, col[..., 2:], value=-1), inv_z, out=out)
+    grid = torch.mm(basis, terms.reshape(3, -1))  # [S x C*K*N*2]
+    return grid.reshape(1, len(basis), c * k * n, 2)
 
 
 def _sample(gray: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
@@ -588,11 +590,15 @@ class PatchMatch:
         return out
 
     def _evaluate_batch(self, st, idx, depth, normal, it, deformable):
-        n, k = depth.shape
+        """``_evaluate`` of one batch, worked hypothesis-major: [K x N] planes with the pixels
+        running along them, the layout ``affine_grid`` and ``ncc_cost`` take. Returns [N x K]."""
+        depth = depth.T.contiguous()  # [K x N]
+        normal = normal.transpose(0, 1).contiguous()  # [K x N x 3]
+        k, n = depth.shape
         rays = st.rays[idx]  # [N x 3]
         # plane n.X + d = 0 through X = z K^-1 p; m = n / d as a row vector times K_r^-1
-        d = -depth * (normal * rays[:, None, :]).sum(-1)  # [N x K]
-        mK = (normal / d.clamp_min(1e-9)[..., None]) @ st.K_inv  # [N x K x 3]
+        d = -depth * (normal * rays).sum(-1)  # [K x N]
+        mK = (normal / d.clamp_min(1e-9)[..., None]) @ st.K_inv  # [K x N x 3]
 
         # reference side: the centre window, and for weak pixels with anchors, 3 x 3 anchor windows
         w_all, wr_all, var_all = self._window_stats(st, "centre")
@@ -601,24 +607,30 @@ class PatchMatch:
         pix = torch.stack([px, py, torch.ones_like(px)], 1)  # [N x 3]
         anchors = None
         if deformable:
-            anchors = st.anchors[idx]  # [N x A], -1 = none
+            anchors = st.anchors[idx].T  # [A x N], -1 = none
             has = anchors >= 0
             if not has.any():
                 anchors = None
         if anchors is not None:
             a = anchors.clamp_min(0)
-            na, nw = anchors.shape[1], len(self.anchor_window)
+            na, nw = len(anchors), len(self.anchor_window)
             wa_all, wra_all, vara_all = self._window_stats(st, "anchor")
-            fa = a.reshape(-1)  # [N*A] anchor pixels, pixel-major
-            wa, wra, var_a = wa_all[:, fa], wra_all[:, fa], vara_all[fa]
-            q_a = torch.stack([st.x[a], st.y[a], torch.ones_like(a)], -1).float()  # [N x A x 3]
+            fa = a.reshape(-1)  # [A*N] anchor pixels
+            wa, wra = (t[:, fa].reshape(nw, na, 1, n) for t in (wa_all, wra_all))
+            var_a = vara_all[fa].reshape(na, 1, n)
+            q_a = torch.stack([st.x[a], st.y[a], torch.ones_like(a)], -1).float()  # [A x N x 3]
+            # m . q per anchor and hypothesis: [A x K x N] (q's third component is 1)
+            mq = torch.addcmul(mK[..., 2], mK[..., 0], q_a[:, None, :, 0])
+            mq.addcmul_(mK[..., 1], q_a[:, None, :, 1])
+            has_f = has[:, None].float()  # [A x 1 x N]
+            n_anchor = has_f.sum(0)  # [1 x N]
         s0 = len(self.window)
         if not self.o.affine_window:  # offsets [S x N] of every sample from p, for the exact warp
             qx = px[:, None] + self.window[None, :, 0]
             qy = py[:, None] + self.window[None, :, 1]
             if anchors is not None:
                 off = self.anchor_window.repeat(na, 1)  # [A*nw x 2]
-                flat_a = a[:, :, None].expand(-1, -1, nw).reshape(n, -1)
+                flat_a = a.T[:, :, None].expand(-1, -1, nw).reshape(n, -1)
                 qx = torch.cat([qx, st.x[flat_a] + off[None, :, 0]], 1)
                 qy = torch.cat([qy, st.y[flat_a] + off[None, :, 1]], 1)
             dx, dy = (qx - px[:, None]).T, (qy - py[:, None]).T
@@ -628,30 +640,25 @@ class PatchMatch:
             # H = A - b mK^T, the plane-induced homography into normalised source coordinates;
             # its value at the centre, H p = A p + b / z, needs no 3 x 3 per hypothesis
             A, b = self.A[v], self.b[v]
-            num_c = (pix @ A.T)[:, None, :] + b / depth[..., None]  # [N x K x 3]
+            num_c = (pix @ A.T) + b / depth[..., None]  # [K x N x 3]
             if self.o.affine_window:  # each window warped to first order about its own centre
-                cols = [A[:, j] - b * mK[..., j, None] for j in (0, 1)]  # [N x K x 3] each
-                grid = self._affine_grid(*cols, num_c[:, :, None], self.window_basis)
-                c = self._ncc(w, wr, var_r, _sample(src.gray, grid).reshape(s0, n, k))
+                cols = [A[:, j] - b * mK[..., j, None] for j in (0, 1)]  # [K x N x 3] each
+                grid = self._affine_grid(*cols, num_c[None], self.window_basis)
+                c = self._ncc(w, wr, var_r, _sample(src.gray, grid).reshape(s0, k, n))
                 if anchors is not None:
-                    num_a = (q_a @ A.T)[:, None] - b * torch.bmm(mK, q_a.transpose(1, 2))[..., None]
+                    num_a = (q_a @ A.T)[:, None] - b * mq[..., None]  # [A x K x N x 3]
                     grid = self._affine_grid(*cols, num_a, self.anchor_basis)
-                    ca = self._ncc(wa, wra, var_a, _sample(src.gray, grid).reshape(nw, n * na, k))
+                    samples = _sample(src.gray, grid).reshape(nw, na, k, n)
+                    ca = self._ncc(wa, wra, var_a, samples)  # [A x K x N]
             else:  # the exact homography at every sample, all windows in one batch
-                H = A - b[:, None] * mK[..., None, :]  # [N x K x 3 x 3]
+                H = A - b[:, None] * mK[..., None, :]  # [K x N x 3 x 3]
                 samples = self._warp(src.gray, H, num_c, dx, dy)
                 c = self._ncc(w, wr, var_r, samples[:s0])
-                if anchors is not None:  # [A*nw x N x K], anchor-major -> [nw x N*A x K]
-                    anchor_samples = (
-                        samples[s0:].reshape(na, nw, n, k).permute(1, 2, 0, 3)
-                        .reshape(nw, n * na, k)
-                    )
+                if anchors is not None:  # [A*nw x K x N], anchor-major -> [nw x A x K x N]
+                    anchor_samples = samples[s0:].reshape(na, nw, k, n).transpose(0, 1)
                     ca = self._ncc(wa, wra, var_a, anchor_samples)
             if anchors is not None:
-                ca = ca.reshape(n, na, k).transpose(1, 2)  # [N x K x A] per anchor window
-                has_f = has[:, None, :].float()
-                n_anchor = has_f.sum(-1)
-                mean_anchor = (ca * has_f).sum(-1) / n_anchor.clamp_min(1)
+                mean_anchor = (ca * has_f).sum(0) / n_anchor.clamp_min(1)  # [K x N]
                 lam = self.o.centre_weight
                 # Eq. 19: only mask-valid anchors count; none left -> centre term alone
                 c = torch.where(n_anchor > 0, lam * c + (1 - lam) * mean_anchor, c)
@@ -670,30 +677,31 @@ class PatchMatch:
                 )
             costs.append(c)
             valids.append(ok)
-        cost = torch.stack(costs, -1)  # [N x K x V]
+        cost = torch.stack(costs, -1)  # [K x N x V]
         valid = torch.stack(valids, -1)
         agg = self._aggregate(cost, valid, it, depth, st)
         # a plane seen from behind (n . ray >= 0) is no hypothesis at all
-        return torch.where(d > 1e-9, agg, torch.full_like(agg, math.inf))
+        return torch.where(d > 1e-9, agg, torch.full_like(agg, math.inf)).T
 
     def _warp(self, gray, H, num_c, dx, dy) -> torch.Tensor:
-        """Source samples [S x N x K] of ``gray`` through the homographies H [N x K x 3 x 3]
-        at p + (dx, dy): ``num_c`` = H p [N x K x 3], offsets dx, dy [S x N] from p. The
+        """Source samples [S x K x N] of ``gray`` through the homographies H [K x N x 3 x 3]
+        at p + (dx, dy): ``num_c`` = H p [K x N x 3], offsets dx, dy [S x N] from p. The
         homography is applied as H p + dx H[:, 0] + dy H[:, 1] per component."""
-        n, k, _ = num_c.shape
+        k, n, _ = num_c.shape
+        dx, dy = dx[:, None], dy[:, None]  # [S x 1 x N]
         gx, gy, gz = (
-            torch.addcmul(torch.addcmul(num_c[..., i], dx[..., None], H[..., i, 0]),
-                          dy[..., None], H[..., i, 1])
+            torch.addcmul(torch.addcmul(num_c[..., i], dx, H[..., i, 0]), dy, H[..., i, 1])
             for i in range(3)
-        )  # [S x N x K] each
+        )  # [S x K x N] each
         inv_z = gz.clamp_min(1e-8).reciprocal_()
-        grid = torch.stack([gx.mul_(inv_z), gy.mul_(inv_z)], -1)  # [S x N x K x 2]
-        return _sample(gray, grid.reshape(1, len(dx), n * k, 2)).reshape(len(dx), n, k)
+        grid = torch.stack([gx.mul_(inv_z), gy.mul_(inv_z)], -1)  # [S x K x N x 2]
+        return _sample(gray, grid.reshape(1, len(dx), k * n, 2)).reshape(len(dx), k, n)
 
     def _reprojection_error(self, st, v, idx, sx, sy, flat, ok) -> torch.Tensor:
-        """Forward-backward reprojection error (px, capped) through source ``v``'s depth map."""
+        """Forward-backward reprojection error [K x N] (px, capped) through source ``v``'s
+        depth map, for the source pixels ``sx``, ``sy`` [K x N] of the pixels ``idx`` [N]."""
         src = self.srcs[v]
-        d_s = self.src_depth[v].reshape(-1)[flat]  # [N x K]
+        d_s = self.src_depth[v].reshape(-1)[flat]  # [K x N]
         R, t = self.rel[v]
         K_s_inv = torch.as_tensor(np.linalg.inv(src.K), dtype=torch.float32, device=self.device)
         pix = torch.stack([sx.float(), sy.float(), torch.ones_like(d_s)], -1)
@@ -705,9 +713,7 @@ class PatchMatch:
         K_r = torch.as_tensor(st.frame.K, dtype=torch.float32, device=self.device)
         p = X_r @ K_r.T
         back = p[..., :2] / p[..., 2:].clamp_min(1e-8)
-        err = torch.linalg.norm(
-            back - torch.stack([st.x[idx], st.y[idx]], -1)[:, None].float(), dim=-1
-        )
+        err = torch.linalg.norm(back - torch.stack([st.x[idx], st.y[idx]], -1).float(), dim=-1)
         err = torch.where(
             (d_s > 0) & (p[..., 2] > 0) & ok, err, torch.full_like(err, self.o.geometric_max_px)
         )
@@ -715,15 +721,16 @@ class PatchMatch:
 
     def _aggregate(self, cost, valid, it, depth, st) -> torch.Tensor:
         """ACMM-style view selection: a view's weight is the likelihood of its good costs among
-        the K hypotheses; the aggregated cost is the weighted mean over the views valid for each
-        hypothesis, +inf when none is (Eq. 17) or the depth is out of range."""
+        the K hypotheses; the aggregated cost [K x N] is the weighted mean over the views valid
+        for each hypothesis, +inf when none is (Eq. 17) or the depth is out of range.
+        cost, valid: [K x N x V]; depth: [K x N]."""
         good = 0.8 * math.exp(-(it**2) / 90) * self.o.good_cost / 0.8
         like = torch.where(
             valid & (cost < good), torch.exp(-(cost**2) / 0.18), torch.zeros_like(cost)
         )
-        weight = like.mean(1)  # [N x V]
+        weight = like.mean(0)  # [N x V]
         weight = torch.where(weight.sum(-1, keepdim=True) > 0, weight, torch.ones_like(weight))
-        wv = weight[:, None, :] * valid.float()  # [N x K x V]
+        wv = weight * valid.float()  # [K x N x V]
         total = wv.sum(-1)
         agg = (wv * cost).sum(-1) / total.clamp_min(1e-12)
         in_range = (depth >= st.lo) & (depth <= st.hi)
