@@ -31,6 +31,7 @@ from colmask.dense.views import ViewSelectionOptions, depth_range, rank_sources
 from colmask.dense.workspace import read_workspace
 from colmask.depth_maps import depth_map_path, read_array
 from colmask.errors import ColmaskError
+from colmask.report import peak_rss_mib
 
 #: small and quick, but every stage present (two scales, deformable, geometric pass)
 QUICK = dataclasses.replace(
@@ -279,6 +280,8 @@ def test_parallel_jobs_write_the_same_maps(mvs_done, tmp_path):
     PatchMatchBackend(options=QUICK, jobs=2).run(copy, copy / "masks")
     report = json.loads((copy / "mvs_report.json").read_text())
     assert report["jobs"] == 2 and report["threads"] == 1
+    # the job processes' memory is counted: each holds its own torch beside this process
+    assert report["peak_rss_mib"] > peak_rss_mib() + 150
     assert sorted(report["per_image"]) == sorted(v["name"] for v in gt["views"])
     for v in gt["views"]:
         for kind in ("photometric", "geometric"):
@@ -340,7 +343,8 @@ def test_parallelism_follows_cores_and_load(monkeypatch):
     assert PatchMatchBackend(jobs=2)._parallelism(cpu) == (2, 1)  # asked for: no override
 
 
-def test_corrupt_existing_map_is_named(mvs_done, tmp_path):
+@pytest.mark.parametrize("jobs", [1, 2])  # 2: raised in a job process, reported here
+def test_corrupt_existing_map_is_named(mvs_done, tmp_path, jobs):
     import shutil
 
     work, gt = mvs_done
@@ -350,7 +354,7 @@ def test_corrupt_existing_map_is_named(mvs_done, tmp_path):
     depth_map_path(copy, name, "photometric").write_bytes(b"12&7&1&garbage")
     depth_map_path(copy, name, "geometric").unlink()
     with pytest.raises(ColmaskError, match=name):
-        PatchMatchBackend(options=QUICK).run(copy, copy / "masks")
+        PatchMatchBackend(options=QUICK, jobs=jobs).run(copy, copy / "masks")
 
 
 def test_no_sparse_points_suggests_depth_range(tmp_path, capsys):

@@ -39,8 +39,9 @@ def add_parser(subparsers) -> None:
     )
     parser.add_argument(
         "--jobs", type=int,
-        help="views matched at once, each in its own thread (default on the CPU: one per core, "
-        "at most 4, each on 1 torch thread; 1 on CUDA, with --compile or on a busy machine)",
+        help="views matched at once: job processes on the CPU, threads on CUDA (default on the "
+        "CPU: one per core, at most 4, each on 1 torch thread; 1 on CUDA, with --compile or on "
+        "a busy machine)",
     )
     parser.add_argument(
         "--threads", type=int,

@@ -9,20 +9,24 @@ normal maps it writes ``cost_maps/`` (aggregated NCC cost, 2 = none),
 (1 = unreliable pixel, which fusion tests with APD's stricter threshold).
 Every file is written atomically; an image whose files all exist is skipped
 on a rerun unless ``overwrite``. On the CPU, ``jobs`` reference views are
-matched at once, each in its own thread on one core (torch releases the GIL
-in its kernels): per image that is faster than spreading one image over the
-cores, whose kernels are too small to split well (docs/dense.md).
+matched at once, each in its own job process on one core: per image that is
+faster than spreading one image over the cores, whose kernels are too small
+to split well, and than threads, which the GIL serialises through PatchMatch's
+many small torch calls (docs/dense.md).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import multiprocessing
 import os
 import threading
 import time
 import warnings
-from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import ThreadPoolExecutor, as_completed
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -117,21 +121,136 @@ def busy_cores(samples: int = 5, interval: float = 0.05) -> float:
     return float(sorted(counts)[len(counts) // 2])
 
 
-def each(items: Sequence, fn: Callable, jobs: int, desc: str) -> Iterator[tuple[Any, Any]]:
-    """(item, fn(item)) for every item as each finishes, ``jobs`` at a time in threads, under a
-    progress bar. The first failure is raised and the items not yet started are dropped."""
-    if jobs <= 1 or len(items) <= 1:
-        for item in progress(items, desc=desc, total=len(items)):
-            yield item, fn(item)
+@dataclasses.dataclass(frozen=True)
+class _Job:
+    """What a job needs to match views on its own; picklable, for the job processes.
+    plan: per planned view index its ``sources`` (view indices) and depth ``range``."""
+
+    workspace: Path
+    ws: Workspace
+    masks: DenseMasks | None
+    options: PatchMatchOptions
+    device: str
+    plan: dict[int, dict[str, Any]]
+
+
+class _Matcher:
+    """One job's PatchMatch state and bounded caches: matches a view and writes its maps."""
+
+    def __init__(self, job: _Job) -> None:
+        import torch
+
+        self.job, self.o = job, job.options
+        self.pm = PatchMatch(self.o, job.device)
+        self.cache = FrameCache(job.ws, job.masks, torch.device(job.device), self.o.source_cache)
+        self.depths: dict[int, np.ndarray | None] = {}
+
+    def __call__(self, kind: str, index: int) -> float:
+        """Seconds taken to match view ``index``'s ``kind`` pass and write its maps."""
+        start = time.perf_counter()
+        job, view = self.job, self.job.ws.views[index]
+        name, plan = view.name, job.plan[index]
+        init = read_result(job.workspace, name, "photometric") if kind == "geometric" else None
+        if init is not None and self.o.geometric_iterations <= 0:
+            res = init
+        else:
+            res = self.pm.estimate(
+                self._frames(view),
+                [self._frames(job.ws.views[i]) for i in plan["sources"]],
+                plan["range"],
+                seed=index,
+                init=init,
+                source_depths=None if init is None else [
+                    self._source_depth(i) for i in plan["sources"]
+                ],
+                full=self._full(view),
+            )
+        _write_result(job.workspace, name, kind, res)
+        return time.perf_counter() - start
+
+    def _frames(self, view: View):
+        return [self.cache.get(view, s) for s in self.o.scales]
+
+    def _full(self, view: View):
+        return None if self.o.scales[-1] == 1 else self.cache.get(view, 1)
+
+    def _source_depth(self, i: int) -> np.ndarray | None:
+        if i not in self.depths:
+            path = depth_map_path(self.job.workspace, self.job.ws.views[i].name, "photometric")
+            self.depths[i] = read_array(path) if path.is_file() else None
+            while len(self.depths) > self.o.source_cache:
+                self.depths.pop(next(iter(self.depths)))
+        return self.depths[i]
+
+
+_MATCHER: _Matcher | None = None  # a job process's own
+
+
+def _start_job(job: _Job) -> None:
+    """Initialiser of a job process: one torch thread, its own matcher."""
+    import torch
+
+    global _MATCHER
+    torch.set_num_threads(1)
+    _MATCHER = _Matcher(job)
+
+
+def _match_in_job(kind: str, index: int) -> tuple[float, int, float]:
+    """(seconds, pid, peak RSS MiB so far) of one view's pass, in a job process."""
+    return _MATCHER(kind, index), os.getpid(), peak_rss_mib()
+
+
+@contextmanager
+def _jobs(job: _Job, jobs: int):
+    """(match, job_peaks): ``match(kind, indices, desc)`` yields (index, seconds) as each
+    view finishes, ``jobs`` at a time, under a progress bar; ``job_peaks`` {pid: peak RSS
+    MiB} of the job processes. One job runs here; several run in job processes on the
+    CPU (spawned, each with one torch thread and its own caches for both passes) and in
+    threads on CUDA. The first failure is raised and the views not yet started are dropped."""
+    job_peaks: dict[int, float] = {}
+    if jobs <= 1:
+        matcher = _Matcher(job)
+
+        def match(kind: str, indices: Sequence[int], desc: str):
+            for index in progress(indices, desc=desc, total=len(indices)):
+                yield index, matcher(kind, index)
+
+        yield match, job_peaks
         return
-    with ThreadPoolExecutor(jobs, thread_name_prefix="colmask-mvs") as pool:
-        futures = {pool.submit(fn, item): item for item in items}
+    if job.device == "cpu":
+        pool = ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"),
+                                   initializer=_start_job, initargs=(job,))
+        task: Callable = _match_in_job
+    else:
+        pool = ThreadPoolExecutor(jobs, thread_name_prefix="colmask-mvs")
+        local = threading.local()
+
+        def task(kind: str, index: int) -> tuple[float, int, float]:
+            if not hasattr(local, "matcher"):
+                local.matcher = _Matcher(job)
+            return local.matcher(kind, index), 0, 0.0
+
+    def match(kind: str, indices: Sequence[int], desc: str):
+        futures = {pool.submit(task, kind, index): index for index in indices}
         try:
             for done in progress(as_completed(futures), desc=desc, total=len(futures)):
-                yield futures[done], done.result()
+                try:
+                    seconds, pid, peak = done.result()
+                except BrokenProcessPool as exc:
+                    raise ColmaskError(
+                        "a PatchMatch job process died (out of memory?); try --jobs 1"
+                    ) from exc
+                if pid:
+                    job_peaks[pid] = max(job_peaks.get(pid, 0.0), peak)
+                yield futures[done], seconds
         finally:
             for future in futures:
                 future.cancel()
+
+    try:
+        yield match, job_peaks
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def write_stereo_configs(ws: Workspace, names: list[str]) -> None:
@@ -178,8 +297,8 @@ class PatchMatchBackend(MVSBackend):
         if jobs is not None and jobs < 1:
             raise ColmaskError(f"--jobs needs a positive count, got {jobs}")
         if compile and jobs is not None and jobs > 1:
-            raise ColmaskError("--compile runs one job at a time (torch.compile is not "
-                               "thread-safe): drop --jobs or --compile")
+            raise ColmaskError("--compile runs one job at a time (each job process would "
+                               "compile anew): drop --jobs or --compile")
         if depth_range is not None and not (0 < depth_range[0] < depth_range[1]):
             raise ColmaskError(
                 f"--depth-range needs 0 < MIN < MAX, got {depth_range[0]} {depth_range[1]}"
@@ -262,65 +381,18 @@ class PatchMatchBackend(MVSBackend):
 
         per_image: dict[str, dict[str, Any]] = {}
         todo = [v for v in ws.views if v.index in plan]
-        local = threading.local()  # per job: its PatchMatch state and bounded caches
-
-        def worker():
-            if not hasattr(local, "pm"):
-                local.pm = PatchMatch(o, device)
-                local.cache = FrameCache(ws, masks, device, o.source_cache)
-                local.depths = {}
-            return local
-
-        def frames(view: View):
-            return [worker().cache.get(view, s) for s in o.scales]
-
-        def full(view: View):
-            return None if o.scales[-1] == 1 else worker().cache.get(view, 1)
-
-        def source_depth(i: int) -> np.ndarray | None:
-            depths = worker().depths
-            if i not in depths:
-                path = depth_map_path(workspace, ws.views[i].name, "photometric")
-                depths[i] = read_array(path) if path.is_file() else None
-                while len(depths) > o.source_cache:
-                    depths.pop(next(iter(depths)))
-            return depths[i]
-
-        def photometric(v: View) -> float:
-            start = time.perf_counter()
-            srcs = [frames(ws.views[i]) for i in plan[v.index]["sources"]]
-            res = worker().pm.estimate(
-                frames(v), srcs, plan[v.index]["range"], seed=v.index, full=full(v)
-            )
-            _write_result(workspace, v.name, "photometric", res)
-            return time.perf_counter() - start
-
-        def geometric(v: View) -> float:
-            start = time.perf_counter()
-            init = read_result(workspace, v.name, "photometric")
-            if o.geometric_iterations <= 0:
-                _write_result(workspace, v.name, "geometric", init)
-                return time.perf_counter() - start
-            src_ids = plan[v.index]["sources"]
-            res = worker().pm.estimate(
-                frames(v),
-                [frames(ws.views[i]) for i in src_ids],
-                plan[v.index]["range"],
-                seed=v.index,
-                init=init,
-                source_depths=[source_depth(i) for i in src_ids],
-                full=full(v),
-            )
-            _write_result(workspace, v.name, "geometric", res)
-            return time.perf_counter() - start
-
-        for kind, fn in (("photometric", photometric), ("geometric", geometric)):
-            pending = [
-                v for v in todo if self.overwrite or not _complete(workspace, v.name, kind)
-            ]
-            with timer(kind):
-                for v, seconds in each(pending, fn, jobs, f"mvs {kind}"):
-                    per_image.setdefault(v.name, {})[f"{kind}_s"] = round(seconds, 3)
+        job = _Job(workspace, ws, masks, o, str(device), plan)
+        with _jobs(job, jobs) as (match, job_peaks):
+            for kind in ("photometric", "geometric"):
+                pending = [
+                    v.index for v in todo
+                    if self.overwrite or not _complete(workspace, v.name, kind)
+                ]
+                with timer(kind):
+                    for index, seconds in match(kind, pending, f"mvs {kind}"):
+                        per_image.setdefault(ws.views[index].name, {})[f"{kind}_s"] = round(
+                            seconds, 3
+                        )
 
         with timer("report"):
             write_stereo_configs(ws, [v.name for v in todo])
@@ -348,7 +420,8 @@ class PatchMatchBackend(MVSBackend):
                 3,
             ),
             "points": points,
-            "peak_rss_mib": peak_rss_mib(),
+            # this process and every job process at its peak: a bound on the run's memory
+            "peak_rss_mib": round(peak_rss_mib() + sum(job_peaks.values()), 1),
             "backend": self.name,
             "preset": self.preset,
             "device": str(device),
