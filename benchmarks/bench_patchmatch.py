@@ -3,6 +3,7 @@
     python benchmarks/bench_patchmatch.py -o /tmp/bench_pm --preset fast --threads 1
     python benchmarks/bench_patchmatch.py -o /tmp/bench_pm --preset fast --threads 2
     python benchmarks/bench_patchmatch.py -o /tmp/bench_pm --preset fast --compile
+    python benchmarks/bench_patchmatch.py -o /tmp/bench_pm --preset paper --repeat 1 --seed 1
 
 The sequence is crane-easy's whole trajectory in ``--frames`` frames, as in
 ``bench_mvs.py --frames 12``, with its undistorted workspace built from the true
@@ -36,6 +37,8 @@ def main() -> int:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--compile", action="store_true")
     parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--seed", type=int, default=0,
+                        help="PatchMatchOptions.seed (colmask mvs --seed): the run-to-run spread")
     args = parser.parse_args()
 
     import torch
@@ -57,6 +60,8 @@ def main() -> int:
     options = PRESETS[args.preset]
     if args.compile:  # only named when asked: the script also times older commits
         options = replace(options, compile=True)
+    if args.seed:
+        options = replace(options, seed=args.seed)
     ws = read_workspace(ws_dir)
     view = ws.views[args.view]
     ranked = rank_sources(ws, view, ViewSelectionOptions(max_candidates=options.max_candidates,
