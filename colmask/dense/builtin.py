@@ -381,15 +381,18 @@ class PatchMatchBackend(MVSBackend):
 
         per_image: dict[str, dict[str, Any]] = {}
         todo = [v for v in ws.views if v.index in plan]
+        pending = {
+            kind: [v.index for v in todo
+                   if self.overwrite or not _complete(workspace, v.name, kind)]
+            for kind in ("photometric", "geometric")
+        }
+        # no more job processes than views to match (none at all on a complete rerun)
+        busy = min(jobs, max(len(p) for p in pending.values()))
         job = _Job(workspace, ws, masks, o, str(device), plan)
-        with _jobs(job, jobs) as (match, job_peaks):
-            for kind in ("photometric", "geometric"):
-                pending = [
-                    v.index for v in todo
-                    if self.overwrite or not _complete(workspace, v.name, kind)
-                ]
+        with _jobs(job, busy) as (match, job_peaks):
+            for kind, indices in pending.items():
                 with timer(kind):
-                    for index, seconds in match(kind, pending, f"mvs {kind}"):
+                    for index, seconds in match(kind, indices, f"mvs {kind}"):
                         per_image.setdefault(ws.views[index].name, {})[f"{kind}_s"] = round(
                             seconds, 3
                         )
