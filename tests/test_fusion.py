@@ -145,14 +145,7 @@ def test_points_near_an_occluder_need_more_sources(exact, tmp_path):
 def test_thresholds_are_applied(exact, tmp_path):
     root, gt = exact
     v = gt["views"][1]
-    noisy = tmp_path / "ws"
-    import shutil
-
-    shutil.copytree(root, noisy)
-    rng = np.random.default_rng(0)
-    for view in gt["views"]:  # 3 % depth noise breaks the 1 % relative-depth test
-        depth = view["depth"] * (1 + 0.03 * rng.standard_normal(view["depth"].shape))
-        write_array(depth_map_path(noisy, view["name"]), depth.astype(np.float32))
+    noisy = _noisy_copy(exact, tmp_path, 0.03)  # 3 % breaks the 1 % relative-depth test
     strict = read_points(fuse(noisy, tmp_path / "strict.ply"))
     loose_opts = dataclasses.replace(
         FusionOptions(), max_depth_error=0.2, max_reproj_error=20, dynamic=False
@@ -160,6 +153,72 @@ def test_thresholds_are_applied(exact, tmp_path):
     loose = read_points(fuse(noisy, tmp_path / "loose.ply", options=loose_opts))
     assert len(strict) < 0.5 * len(loose)
     assert v["name"]
+
+
+def _noisy_copy(exact, tmp_path, noise: float):
+    """The exact workspace copied, every depth map with ``noise`` relative Gaussian noise."""
+    import shutil
+
+    root, gt = exact
+    noisy = tmp_path / "ws"
+    shutil.copytree(root, noisy)
+    rng = np.random.default_rng(0)
+    for view in gt["views"]:
+        depth = view["depth"] * (1 + noise * rng.standard_normal(view["depth"].shape))
+        write_array(depth_map_path(noisy, view["name"]), depth.astype(np.float32))
+    return noisy
+
+
+def test_average_takes_the_mean_of_the_supporting_views(exact, tmp_path):
+    """--average fuses the same pixels, each point the mean over its reference and
+    supporting sources: independent depth noise shrinks, the ground plane z = 0 is nearer."""
+    from colmask.dense.fusion import reference_path
+
+    noisy = _noisy_copy(exact, tmp_path, 0.003)  # well inside the 1 % relative-depth test
+    own = fuse(noisy, tmp_path / "own" / "own.ply")
+    mean = fuse(noisy, tmp_path / "mean" / "mean.ply", options=FusionOptions(average=True))
+    xyz_own, xyz_mean = read_points(own), read_points(mean)
+    assert len(xyz_own) == len(xyz_mean) > 100
+    with np.load(reference_path(own)) as a, np.load(reference_path(mean)) as b:
+        assert np.array_equal(a["xy"], b["xy"]) and np.array_equal(a["image"], b["image"])
+    err_own, err_mean = np.abs(xyz_own[:, 2]).mean(), np.abs(xyz_mean[:, 2]).mean()
+    assert err_mean < 0.8 * err_own
+
+
+def _colours(path) -> np.ndarray:
+    from colmask.dense.ply import _VERTEX
+
+    data = path.read_bytes()
+    body = data[data.index(b"end_header\n") + len(b"end_header\n"):]
+    vertex = np.frombuffer(body, _VERTEX)
+    return np.stack([vertex[c] for c in ("red", "green", "blue")], 1).astype(float)
+
+
+def test_colour_is_the_mean_over_the_supporting_views(exact, tmp_path):
+    """As APD-MVS: a point's colour averages its reference pixel and its supporting source
+    pixels. One view painted white brightens the points other views fuse with its support."""
+    import shutil
+
+    import cv2
+
+    from colmask.dense.fusion import reference_path
+
+    root, gt = exact
+    painted = tmp_path / "ws"
+    shutil.copytree(root, painted)
+    white = gt["views"][1]["name"]
+    image = cv2.imread(str(painted / "images" / white))
+    cv2.imwrite(str(painted / "images" / white), np.full_like(image, 255))
+    before = _colours(fuse(root, tmp_path / "a" / "a.ply"))
+    out = fuse(painted, tmp_path / "b" / "b.ply")
+    after = _colours(out)
+    with np.load(reference_path(out)) as refs:
+        names, image_of = [str(n) for n in refs["names"]], refs["image"]
+    other = image_of != names.index(white)  # points whose reference is not the white view
+    assert len(before) == len(after)  # the images change the colours only
+    assert (after >= before).all()
+    assert after[other].mean() > before[other].mean() + 5
+    assert (after[other] < 255).all()  # a reference pixel always counts
 
 
 def test_refuses_existing_output_and_missing_maps(exact, tmp_path):
@@ -179,6 +238,9 @@ def test_cli_fuse(exact, tmp_path, capsys):
     out = tmp_path / "cli.ply"
     assert main(["fuse", str(root), "-o", str(out), "--masks", str(root / "masks")]) == 0
     assert out.is_file() and (tmp_path / "fuse_report.json").is_file()
+    assert not json.loads((tmp_path / "fuse_report.json").read_text())["options"]["average"]
+    assert main(["fuse", str(root), "-o", str(out), "--average", "--overwrite"]) == 0
+    assert json.loads((tmp_path / "fuse_report.json").read_text())["options"]["average"]
 
 
 def test_pycolmap_stereo_fusion_reads_the_same_maps(exact, tmp_path):

@@ -39,6 +39,11 @@ def add_parser(subparsers) -> None:
         "completeness; docs/dense.md)",
     )
     parser.add_argument("--near-occluder-consistent", type=int, help="default 2")
+    parser.add_argument(
+        "--average", action="store_true", default=None,
+        help="each point and normal: the mean over its reference and supporting source pixels "
+        "(ACMM), not the reference pixel's own (APD-MVS); docs/dense.md, \"Averaged points\"",
+    )
     parser.set_defaults(func=run)
 
 
@@ -55,6 +60,7 @@ def run(args: argparse.Namespace) -> int:
         "input_type": args.input_type,
         "near_occluder": args.near_occluder,
         "near_occluder_consistent": args.near_occluder_consistent,
+        "average": args.average,
     }
     options = dataclasses.replace(
         PRESETS[args.preset], **{k: v for k, v in changes.items() if v is not None}

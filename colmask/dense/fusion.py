@@ -9,7 +9,10 @@ least one supporting source and APD's dynamic consistency
 for weak reference pixels, 0.30 otherwise). Kept points mark their
 supporting source pixels used, so one surface patch is fused once. Masked
 pixels are pre-marked used, as COLMAP's fusion does, so they never act as
-reference either.
+reference either. A point's colour is the mean over the reference and its
+supporting source pixels (APD-MVS); its position and normal are the
+reference pixel's (APD-MVS), or with ``average`` the mean over the same
+pixels (ACMM's fusion; docs/dense.md, "Averaged points").
 
 Beside the PLY, ``<cloud>.ref.npz`` records each point's reference pixel
 (``image`` index into ``names``, ``xy`` at depth-map resolution, ``map_size``
@@ -56,6 +59,9 @@ class FusionOptions:
     # near_occluder_consistent sources (0 = off; docs/dense.md, "Mask margin")
     near_occluder: float = 0.0
     near_occluder_consistent: int = 2
+    # point and normal: the mean over the reference and its supporting sources (ACMM);
+    # False: the reference pixel's own (APD-MVS, the paper's)
+    average: bool = False
 
 
 PRESETS = {"paper": FusionOptions(), "fast": FusionOptions(num_sources=6)}
@@ -66,7 +72,8 @@ class _Maps:
 
     def __init__(self, ws, view: View, masks: DenseMasks | None, kind: str,
                  near_occluder: float = 0.0) -> None:
-        self.view = view
+        self.view, self._ws = view, ws
+        self._rgb: np.ndarray | None = None
         self.depth = read_array(depth_map_path(ws.root, view.name, kind))
         h, w = self.depth.shape
         normal = read_array(normal_map_path(ws.root, view.name, kind))
@@ -94,6 +101,18 @@ class _Maps:
         self.weak = read_array(weak_path) > 0.5 if weak_path.is_file() else np.zeros((h, w), bool)
         if self.weak.shape != (h, w):
             self.weak = np.zeros((h, w), bool)
+
+
+    @property
+    def rgb(self) -> np.ndarray:
+        """The image at depth-map resolution, read once."""
+        if self._rgb is None:
+            rgb = self._ws.read_rgb(self.view)
+            h, w = self.depth.shape
+            if rgb.shape[:2] != (h, w):
+                rgb = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
+            self._rgb = rgb
+        return self._rgb
 
 
 def reference_path(cloud: Path) -> Path:
@@ -180,6 +199,9 @@ def fuse(
             count = np.zeros(len(z), np.int32)
             dyn = np.zeros(len(z))
             support = []
+            # sums over the reference and its supporting sources
+            rgb_sum = ref.rgb[ys, xs].astype(np.float64)
+            X_sum, n_sum = (X.copy(), n_ref.copy()) if o.average else (None, None)
             for j in sources[view.index]:
                 src_view = ws.views[j]
                 src = maps(src_view)
@@ -210,6 +232,11 @@ def fuse(
                 )
                 count += good
                 dyn += np.where(good, np.exp(-(reproj + 200 * rel + 10 * np.arccos(cos))), 0)
+                g = np.nonzero(good)[0]
+                rgb_sum[g] += src.rgb[vc[g], uc[g]]
+                if o.average:
+                    X_sum[g] += X_s[g]
+                    n_sum[g] += src.normal_world[vc[g], uc[g]]
                 support.append((j, good, vc, uc))
             keep = (count >= o.min_consistent) & (
                 ~ref.near[ys, xs] | (count >= o.near_occluder_consistent)
@@ -223,12 +250,13 @@ def fuse(
                     used[j] = ~maps(ws.views[j]).valid
                 used[j][vc[sel], uc[sel]] = True
             used[view.index][ys[keep], xs[keep]] = True
-            rgb = ws.read_rgb(view)
-            if rgb.shape[:2] != (h, w):
-                rgb = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
+            views = (count + 1)[:, None]  # the reference and its supporting sources
+            if o.average:
+                X = X_sum / views
+                n_ref = n_sum / np.linalg.norm(n_sum, axis=1, keepdims=True).clip(1e-12)
             xyz_all.append(X[keep].astype(np.float32))
             normal_all.append(n_ref[keep].astype(np.float32))
-            rgb_all.append(rgb[ys[keep], xs[keep]])
+            rgb_all.append(np.round(rgb_sum[keep] / views[keep]).astype(np.uint8))
             ref_all.append(np.stack([np.full(int(keep.sum()), position[view.index]), xs[keep],
                                      ys[keep]], 1).astype(np.int32))
             map_size[view.index] = (w, h)
