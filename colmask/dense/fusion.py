@@ -102,7 +102,6 @@ class _Maps:
         if self.weak.shape != (h, w):
             self.weak = np.zeros((h, w), bool)
 
-
     @property
     def rgb(self) -> np.ndarray:
         """The image at depth-map resolution, read once."""
