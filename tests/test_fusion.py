@@ -185,6 +185,16 @@ def test_average_takes_the_mean_of_the_supporting_views(exact, tmp_path):
     assert err_mean < 0.8 * err_own
 
 
+def test_dynamic_test_is_what_thins_noisy_maps(exact, tmp_path):
+    """With 0.5 % depth noise most candidates pass the 1 % relative-depth test but score
+    exp(-200 * 0.005) < 0.30 in APD's dynamic test; --no-dynamic keeps them."""
+    noisy = _noisy_copy(exact, tmp_path, 0.005)
+    strict = read_points(fuse(noisy, tmp_path / "a" / "strict.ply"))
+    plain = read_points(fuse(noisy, tmp_path / "b" / "plain.ply",
+                             options=FusionOptions(dynamic=False)))
+    assert len(plain) > 1.25 * len(strict)
+
+
 def _colours(path) -> np.ndarray:
     from colmask.dense.ply import _VERTEX
 
@@ -241,6 +251,9 @@ def test_cli_fuse(exact, tmp_path, capsys):
     assert not json.loads((tmp_path / "fuse_report.json").read_text())["options"]["average"]
     assert main(["fuse", str(root), "-o", str(out), "--average", "--overwrite"]) == 0
     assert json.loads((tmp_path / "fuse_report.json").read_text())["options"]["average"]
+    assert main(["fuse", str(root), "-o", str(out), "--no-dynamic", "--overwrite"]) == 0
+    options = json.loads((tmp_path / "fuse_report.json").read_text())["options"]
+    assert not options["dynamic"] and not options["average"]
 
 
 def test_pycolmap_stereo_fusion_reads_the_same_maps(exact, tmp_path):

@@ -40,6 +40,11 @@ def add_parser(subparsers) -> None:
     )
     parser.add_argument("--near-occluder-consistent", type=int, help="default 2")
     parser.add_argument(
+        "--no-dynamic", dest="dynamic", action="store_false", default=None,
+        help="leave out APD-MVS's dynamic-consistency test (on by default, Table A1): on noisy "
+        "depth maps of real scenes it keeps few points; docs/dense.md",
+    )
+    parser.add_argument(
         "--average", action="store_true", default=None,
         help="each point and normal: the mean over its reference and supporting source pixels "
         "(ACMM), not the reference pixel's own (APD-MVS); docs/dense.md, \"Averaged points\"",
@@ -61,6 +66,7 @@ def run(args: argparse.Namespace) -> int:
         "near_occluder": args.near_occluder,
         "near_occluder_consistent": args.near_occluder_consistent,
         "average": args.average,
+        "dynamic": args.dynamic,
     }
     options = dataclasses.replace(
         PRESETS[args.preset], **{k: v for k, v in changes.items() if v is not None}
