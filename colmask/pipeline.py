@@ -49,6 +49,8 @@ class RunOptions:
     mask_margin: float | None = None  # dense-stage occluder growth (None: 3, docs/dense.md)
     camera_model: str | None = None  # e.g. PINHOLE; None = the preset's
     camera_params: str | None = None  # "fx,fy,cx,cy"; None = estimated
+    fuse_dynamic: bool = True  # APD's dynamic-consistency test in fusion (Table A1)
+    fuse_average: bool = False  # fused points: mean of their supporting pixels (ACMM)
 
 
 def finished(folder: Path, report: str) -> bool:
@@ -80,14 +82,16 @@ def run(
 ) -> Path:
     """Masks, mask-constrained SfM, masked MVS and mask-consistent fusion; returns ``work``."""
     from colmask import dense, sparse
-    from colmask.dense.fusion import fuse
+    from colmask.dense.fusion import FusionOptions, fuse
     from colmask.undistort import undistort_masks
 
     options = options or RunOptions()
     images, work = Path(images), Path(work)
     previous = _read_json(work / RUN_REPORT)
     if previous and not overwrite and not is_incomplete(work):
-        if previous.get("options") == _as_json(vars(options)):
+        # a run written before an option existed ran with its default
+        recorded = {**_as_json(vars(RunOptions())), **previous.get("options", {})}
+        if recorded == _as_json(vars(options)):
             return work  # the same run, already complete: nothing to redo
         raise ColmaskError(f"{work} holds a finished run with other options; pass --overwrite")
     work = prepare_output(work, overwrite=overwrite, inputs=[images])
@@ -125,7 +129,9 @@ def run(
     with timer("fusion"):
         cloud = work / CLOUD
         if not cloud.is_file():
-            fuse(workspace, cloud, masks_dir=dense_masks, mask_margin=options.mask_margin)
+            fusion = FusionOptions(dynamic=options.fuse_dynamic, average=options.fuse_average)
+            fuse(workspace, cloud, masks_dir=dense_masks, options=fusion,
+                 mask_margin=options.mask_margin)
 
     write_run_report(work, images, options, timer)
     finish_output(work)

@@ -104,3 +104,43 @@ def test_run_refuses_a_folder_that_is_not_a_colmask_run(tiny, tmp_path):
     with pytest.raises(ColmaskError, match="--overwrite"):
         pipeline.run(tiny / "images", work)
     assert (work / "precious.txt").exists()
+
+
+def test_run_passes_the_fusion_flags(tmp_path):
+    from colmask.cli import build_parser
+    from colmask.cli.run import run_options
+
+    parse = build_parser().parse_args
+    plain = run_options(parse(["run", str(tmp_path), "-o", str(tmp_path / "w")]))
+    assert plain.fuse_dynamic and not plain.fuse_average
+    flags = run_options(parse(["run", str(tmp_path), "-o", str(tmp_path / "w"),
+                               "--no-dynamic", "--average"]))
+    assert not flags.fuse_dynamic and flags.fuse_average
+
+
+@pytest.mark.slow
+def test_fusion_flags_reach_the_fusion_and_older_runs_resume(finished_run, tiny, tmp_path):
+    """The run's fusion takes --no-dynamic / --average; a finished run whose report predates
+    an option (it lacks the key) counts as run with that option's default."""
+    import dataclasses
+    import shutil
+
+    work, options = finished_run
+    old = tmp_path / "old"
+    shutil.copytree(work, old)
+    report = json.loads((old / "run_report.json").read_text())
+    del report["options"]["fuse_average"]
+    (old / "run_report.json").write_text(json.dumps(report))
+    assert pipeline.run(tiny / "images", old, options) == old  # resumed: nothing to redo
+    with pytest.raises(ColmaskError, match="other options"):
+        pipeline.run(tiny / "images", old, dataclasses.replace(options, fuse_average=True))
+    # an interrupted run that had not fused yet: only the fusion is redone, with the flags
+    (old / "cloud.ply").unlink()
+    (old / "run_report.json").unlink()
+    (old / INCOMPLETE).touch()
+    flags = dataclasses.replace(options, fuse_dynamic=False, fuse_average=True)
+    pipeline.run(tiny / "images", old, flags)
+    fusion = json.loads((old / "fuse_report.json").read_text())["options"]
+    assert not fusion["dynamic"] and fusion["average"]
+    before = json.loads((work / "fuse_report.json").read_text())["points"]
+    assert json.loads((old / "fuse_report.json").read_text())["points"] > before

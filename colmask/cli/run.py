@@ -19,6 +19,14 @@ def add_run_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--camera-model", help="COLMAP camera model, e.g. PINHOLE")
     parser.add_argument("--camera-params", help="known intrinsics, e.g. fx,fy,cx,cy")
     add_mask_margin(parser)
+    parser.add_argument(
+        "--no-dynamic", dest="fuse_dynamic", action="store_false",
+        help="fusion without APD-MVS's dynamic-consistency test (colmask fuse --no-dynamic)",
+    )
+    parser.add_argument(
+        "--average", dest="fuse_average", action="store_true",
+        help="fused points averaged over their supporting pixels (colmask fuse --average)",
+    )
 
 
 def add_parser(subparsers) -> None:
@@ -45,6 +53,7 @@ def run_options(args: argparse.Namespace, **overrides):
         mask_preset=args.preset, sfm_preset=args.sfm_preset, mvs_preset=args.mvs_preset,
         backend=args.backend, device=args.device or "cpu", camera_model=args.camera_model,
         camera_params=args.camera_params, mask_margin=args.mask_margin,
+        fuse_dynamic=args.fuse_dynamic, fuse_average=args.fuse_average,
     )
     settings.update(overrides)
     return RunOptions(**settings)
