@@ -5,8 +5,9 @@
 The 11 photos of the Chateau de Sceaux ((c) 2012 Pierre Moulon, openMVG
 ImageDataset_SceauxCastle; 2832 x 2128, intrinsics in ``K.txt``) are resized to
 the longest side ``--size``, K with them, and go through ``colmask run`` with the
-known intrinsics (PINHOLE). The same depth maps are then fused again without
-APD-MVS's dynamic-consistency test, and by COLMAP's own fusion
+known intrinsics (PINHOLE) and ``--segmenter`` (``none``: the no-mask run). The
+same depth maps are then fused again without APD-MVS's dynamic-consistency
+test, and by COLMAP's own fusion
 (``pycolmap.stereo_fusion`` with the masks), and the script prints one Markdown
 row: registered images, occluder share of the masks, valid depth pixels, fused
 points of each fusion, seconds per stage. A rerun resumes ``colmask run`` and
@@ -57,14 +58,15 @@ def main() -> int:
     parser.add_argument("--data", type=Path, default=DATA, help="the sceaux image folder")
     parser.add_argument("--size", type=int, default=1000, help="longest side, px")
     parser.add_argument("--mvs-preset", default="fast")
+    parser.add_argument("--segmenter", default="geometry", help="colmask run --segmenter")
     args = parser.parse_args()
 
     params = resized(args.data, args.out / "images", args.size)
-    work = args.out / f"run-{args.mvs_preset}"
+    work = args.out / f"run-{args.mvs_preset}-{args.segmenter}"
     env = dict(os.environ, COLMASK_PROGRESS="0")
     start = time.perf_counter()
     subprocess.run([sys.executable, "-m", "colmask", "run", str(args.out / "images"),
-                    "-o", str(work), "--mvs-preset", args.mvs_preset,
+                    "-o", str(work), "--mvs-preset", args.mvs_preset, "--segmenter", args.segmenter,
                     "--camera-model", "PINHOLE", "--camera-params", params], check=True, env=env)
     wall = time.perf_counter() - start
 
@@ -88,11 +90,12 @@ def main() -> int:
                                         output_type="PLY").points3D)
     share = json.loads((work / "masks" / "masks_report.json").read_text())["mean_foreground_ratio"]
     valid = np.mean([v["valid_ratio"] for v in mvs["per_image"].values()])
-    print("| size | MVS preset | registered | occluder share | valid depth | fused | "
+    print("| size | MVS preset | segmenter | registered | occluder share | valid depth | fused | "
           "fused, no dynamic test | COLMAP fusion | depth s/image | total s | wall s |")
-    print("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
-    print(f"| {args.size} | {args.mvs_preset} | {run['registered_images']}/{run['images']} | "
-          f"{share:.3f} | {valid:.3f} | {fused} | {no_dynamic} | {colmap} | "
+    print("| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+    print(f"| {args.size} | {args.mvs_preset} | {args.segmenter} | "
+          f"{run['registered_images']}/{run['images']} | {share:.3f} | {valid:.3f} | "
+          f"{fused} | {no_dynamic} | {colmap} | "
           f"{mvs['seconds_per_image']} | {run['seconds']['total']} | {wall:.1f} |")
     return 0
 
