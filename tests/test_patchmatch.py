@@ -84,7 +84,9 @@ def _estimate(root, view_index, options, masks=True):
 
 def test_depth_on_a_textured_plane_is_accurate(plane):
     root, gt = plane
-    res, _, _ = _estimate(root, 0, QUICK)
+    # QUICK's (2, 1) iterations leave the median at 1.4-2.4 % over seeds 0-7, too close to
+    # the bound for float rounding on another CPU; fast's (3, 2) converge to 0.5-0.9 %
+    res, _, _ = _estimate(root, 0, dataclasses.replace(QUICK, iterations=(3, 2)))
     truth = gt["views"][0]["depth"]
     ok = res.depth > 0
     assert ok.mean() > 0.6
