@@ -99,6 +99,8 @@ def main() -> int:
     parser.add_argument("--seed", type=int, default=0,
                         help="PatchMatch base seed (colmask mvs --seed): the run-to-run spread")
     parser.add_argument("--mask-margin", help="colmask mvs / fuse --mask-margin (default theirs)")
+    parser.add_argument("--normal-smoothing",
+                        help="colmask mvs --normal-smoothing (default its own; 0 = off)")
     args = parser.parse_args()
 
     from colmask.synth import generate
@@ -117,6 +119,8 @@ def main() -> int:
             suffix = f"-masks-{args.masks.name}" if args.masks else ""
             suffix += f"-seed{args.seed}" if args.seed else ""
             suffix += f"-margin{args.mask_margin}" if args.mask_margin is not None else ""
+            if args.normal_smoothing is not None:
+                suffix += f"-normals{args.normal_smoothing}"
             ws = args.out / tag / f"{preset}-{cond}{suffix}"
             done = ws / "row.json"
             if args.reuse and done.is_file():
@@ -157,6 +161,8 @@ def run_mvs(args, seq: Path, ws: Path, preset: str, label: str, masks: list[str]
         *(["--jobs", args.jobs] if args.jobs else []),
         *(["--compile"] if args.compile else []),
         *(["--seed", str(args.seed)] if args.seed else []),
+        *(["--normal-smoothing", args.normal_smoothing] if args.normal_smoothing is not None
+          else []),
     )
     cpu1 = os.times()
     mvs = json.loads((ws / "mvs_report.json").read_text())
@@ -173,6 +179,7 @@ def run_mvs(args, seq: Path, ws: Path, preset: str, label: str, masks: list[str]
         "compile": args.compile,
         "seed": args.seed,
         "mask_margin": mvs.get("mask_margin"),
+        "normal_smoothing": mvs.get("options", {}).get("normal_smoothing", 0),
         "mvs_wall_s": round(mvs_s, 1),
         "mvs_cpu_s": round(cpu_s, 1),
         "mvs_s_per_image": round(mvs_s / mvs["images"], 2),

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 import toy_dense_scene as toy
 
 from colmask.cli import main
@@ -25,6 +26,7 @@ from colmask.dense.patchmatch import (
     _Reference,
     affine_grid,
     ncc_cost,
+    smooth_normals,
     window_offsets,
 )
 from colmask.dense.views import ViewSelectionOptions, depth_range, rank_sources
@@ -96,6 +98,49 @@ def test_depth_on_a_textured_plane_is_accurate(plane):
     ys, xs = np.nonzero(ok)
     rays = np.stack([xs, ys, np.ones_like(xs)], 1) @ np.linalg.inv(gt["K"]).T
     assert np.all(np.sum(res.normal[ok] * rays, 1) < 0)
+
+
+def _angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.degrees(np.arccos(np.clip(np.sum(a * b, -1), -1, 1)))
+
+
+def test_smoothed_normals_are_nearer_the_plane(plane):
+    """The written normals average depth-similar neighbours: on the toy ground plane they
+    are nearer its true normal than the planes' own, at the same depths."""
+    root, gt = plane
+    options = dataclasses.replace(QUICK, iterations=(3, 2))
+    own, _, _ = _estimate(root, 0, dataclasses.replace(options, normal_smoothing=0))
+    smoothed, _, _ = _estimate(root, 0, options)
+    assert np.array_equal(own.depth, smoothed.depth)
+    ok = own.depth > 0
+    truth = toy.ground_normals(gt["views"][0])[ok]
+    before = np.median(_angle_deg(own.normal[ok], truth))
+    after = np.median(_angle_deg(smoothed.normal[ok], truth))
+    assert after < 0.7 * before
+
+
+def test_smoothing_keeps_surfaces_apart():
+    """A neighbour counts only within 1 % of the pixel's depth: the normals on either side
+    of a depth step, and a thin strip in front of the ground, stay their own; pixels
+    without depth keep theirs."""
+    gen = torch.Generator().manual_seed(0)
+    depth = torch.full((40, 40), 10.0)
+    depth[:, 20:] = 12.0  # a step
+    depth[10, :] = 5.0  # a cable-like strip in front
+    depth[30:, 30:] = 0.0  # no depth
+    left, right, strip = (F.normalize(torch.tensor(v), dim=0) for v in
+                          ([0.0, 0.3, -1.0], [0.3, 0.0, -1.0], [0.0, 0.0, -1.0]))
+    normal = torch.empty(40, 40, 3)
+    normal[:, :20], normal[:, 20:], normal[10] = left, right, strip
+    noisy = F.normalize(normal + 0.05 * torch.randn(40, 40, 3, generator=gen), dim=-1)
+    noisy[30:, 30:] = 0.0
+    out = smooth_normals(depth, noisy, 4, 0.01)
+    for region, truth in ((np.s_[20:, :20], left), (np.s_[:10, 20:], right), (np.s_[10], strip)):
+        err_in = _angle_deg(noisy[region].numpy(), truth.numpy())
+        err_out = _angle_deg(out[region].numpy(), truth.numpy())
+        # the surfaces' normals are 17-24 deg apart: a blend would be 8 deg or more off
+        assert err_out.max() < 5 and err_out.mean() < 0.5 * err_in.mean()
+    assert torch.equal(out[30:, 30:], noisy[30:, 30:])
 
 
 def test_masked_reference_pixels_get_no_depth(plane):
@@ -304,6 +349,21 @@ def test_another_seed_gives_other_maps_of_the_same_quality(mvs_done, tmp_path):
     both = (one.depth > 0) & (other.depth > 0)
     assert both.mean() > 0.5
     assert np.median(np.abs(one.depth[both] / other.depth[both] - 1)) < 0.01
+
+
+def test_normal_smoothing_zero_writes_the_planes_own_normals(mvs_done, tmp_path, capsys):
+    """``--normal-smoothing 0``: the same photometric depths, the planes' own (other) normals
+    (the geometric pass then starts from other normals)."""
+    work, gt = mvs_done
+    copy = _without_maps(work, tmp_path / "ws")
+    PatchMatchBackend(options=QUICK, threads=1, normal_smoothing=0).run(copy, copy / "masks")
+    assert json.loads((copy / "mvs_report.json").read_text())["options"]["normal_smoothing"] == 0
+    name = gt["views"][0]["name"]
+    smoothed, own = read_result(work, name, "photometric"), read_result(copy, name, "photometric")
+    assert np.array_equal(smoothed.depth, own.depth)
+    assert not np.allclose(smoothed.normal, own.normal, atol=1e-3)
+    assert main(["mvs", str(copy), "--normal-smoothing", "-1"]) == 2
+    assert "--normal-smoothing" in capsys.readouterr().err
 
 
 def test_bad_job_counts_are_refused():

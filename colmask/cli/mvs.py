@@ -49,13 +49,20 @@ def add_parser(subparsers) -> None:
     )
     parser.add_argument(
         "--compile", action="store_true",
-        help="torch.compile the matching cost: about 25%% faster on the CPU; needs a C++ "
-        "compiler, and the first run compiles for about 40 s (later runs reuse torch's cache)",
+        help="torch.compile the matching cost: a few %% faster on the CPU (docs/dense.md); "
+        "needs a C++ compiler, and the first run compiles for about 30 s (later runs reuse "
+        "torch's cache)",
     )
     parser.add_argument(
         "--seed", type=int,
         help="base of the per-image random seeds (default 0; image i is seeded by SEED and i): "
         "a run with another seed shows the run-to-run spread of the results",
+    )
+    parser.add_argument(
+        "--normal-smoothing", type=int, metavar="PX",
+        help="radius in px at the matching scale over which each written normal is averaged "
+        "with its depth-similar neighbours (default 4; 0 = each plane's own normal; "
+        "docs/dense.md, 'Smoothed normals')",
     )
     add_mask_margin(parser)
     add_overwrite(parser)
@@ -80,6 +87,7 @@ def run(args: argparse.Namespace) -> int:
         compile=args.compile,
         seed=args.seed,
         mask_margin=args.mask_margin,
+        normal_smoothing=args.normal_smoothing,
     )
     report_path = Path(args.dense) / "mvs_report.json"
     if report_path.is_file():

@@ -24,6 +24,7 @@ def run(
     compile: bool = False,
     seed: int | None = None,
     mask_margin: float | None = None,
+    normal_smoothing: int | None = None,
 ) -> Path:
     """Depth and normal maps for every image of ``workspace``; returns ``workspace/stereo``.
 
@@ -34,7 +35,9 @@ def run(
     the backend to torch.compile its matching cost; ``seed`` is the base of the built-in
     backend's per-image random seeds (another seed shows the run-to-run spread);
     ``mask_margin`` how far the built-in backend grows the masks' occluders, px at a
-    640 px longest side (default ``colmask.dense.masks.MASK_MARGIN``).
+    640 px longest side (default ``colmask.dense.masks.MASK_MARGIN``);
+    ``normal_smoothing`` its normal smoothing radius, px at the matching scale (default
+    the preset's; 0 = the planes' own normals).
     """
     from colmask import plugins
 
@@ -52,6 +55,8 @@ def run(
         options["seed"] = seed
     if mask_margin is not None:
         options["mask_margin"] = mask_margin
+    if normal_smoothing is not None:
+        options["normal_smoothing"] = normal_smoothing
     try:
         instance = cls(**options)
     except TypeError as exc:

@@ -283,6 +283,7 @@ class PatchMatchBackend(MVSBackend):
         compile: bool = False,
         seed: int | None = None,
         mask_margin: float = MASK_MARGIN,
+        normal_smoothing: int | None = None,
     ) -> None:
         if options is None:
             if preset not in PRESETS:
@@ -294,6 +295,12 @@ class PatchMatchBackend(MVSBackend):
             options = dataclasses.replace(options, compile=True)
         if seed is not None:  # the base of the per-image seeds (options.seed, 0 by default)
             options = dataclasses.replace(options, seed=int(seed))
+        if normal_smoothing is not None:
+            if normal_smoothing < 0:
+                raise ColmaskError(
+                    f"--normal-smoothing needs 0 or more px, got {normal_smoothing}"
+                )
+            options = dataclasses.replace(options, normal_smoothing=int(normal_smoothing))
         if jobs is not None and jobs < 1:
             raise ColmaskError(f"--jobs needs a positive count, got {jobs}")
         if compile and jobs is not None and jobs > 1:

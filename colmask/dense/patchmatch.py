@@ -70,6 +70,11 @@ class PatchMatchOptions:
     geometric_weight: float = 0.2  # weight of the forward-backward reprojection error (APD: 0.2)
     geometric_max_px: float = 3.0  # px, the reprojection error is capped here (APD: 3)
     max_cost: float = 0.6  # final cost at or above this: no depth (unreliable)
+    # px at the matching scale: each written normal is the mean over its (2r+1)^2 neighbours
+    # whose depth is within normal_smoothing_depth of its own (docs/dense.md, "Smoothed
+    # normals"); 0 = the planes' own normals
+    normal_smoothing: int = 4
+    normal_smoothing_depth: float = 0.01  # relative depth (the fusion's tau_d, Table A1)
     batch_elements: int = 1 << 20  # N * K * S per batch: bounds memory, fits CPU caches
     source_cache: int = 12  # source images kept decoded (bounded cache)
     seed: int = 0  # random initialisation and refinement
@@ -301,6 +306,29 @@ def _sample(gray: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
     (normalised coordinates, -1 and 1 at the border pixel centres; clamped to the border)."""
     return F.grid_sample(gray[None, None], grid, mode="bilinear", padding_mode="border",
                          align_corners=True)
+
+
+def smooth_normals(depth: torch.Tensor, normal: torch.Tensor, radius: int,
+                   max_rel_depth: float) -> torch.Tensor:
+    """Normals [H x W x 3], each the normalised mean over the (2 radius + 1)^2 pixels around it
+    whose depth [H x W] is within ``max_rel_depth`` of its own (its own included); pixels
+    without depth (0) keep theirs. The photometric cost barely sees a plane's tilt over an
+    11-pixel window at small baselines, so single normals scatter by several degrees while
+    the depths agree (docs/dense.md, "Smoothed normals"); depth-similar neighbours lie on
+    the same surface, and their mean keeps edges and thin occluders apart from the ground."""
+    H, W = depth.shape
+    r = int(radius)
+    d = F.pad(depth, (r, r, r, r))
+    n = F.pad(normal.permute(2, 0, 1), (r, r, r, r))  # [3 x H+2r x W+2r]
+    total = torch.zeros(3, H, W, dtype=normal.dtype, device=normal.device)
+    tol = max_rel_depth * depth
+    for dy in range(2 * r + 1):
+        for dx in range(2 * r + 1):
+            # within tol of a positive depth: a neighbour without depth (0) never counts
+            near = (d[dy : dy + H, dx : dx + W] - depth).abs() <= tol
+            total.addcmul_(n[:, dy : dy + H, dx : dx + W], near.to(normal.dtype))
+    smoothed = F.normalize(total, dim=0).permute(1, 2, 0)
+    return torch.where((depth > 0)[..., None], smoothed, normal)
 
 
 def _compiled(fn):
@@ -836,6 +864,10 @@ class PatchMatch:
         cost = cost.clamp_max(2.0)
         weak = st.weak & st.valid
         H, W = st.H, st.W
+        if self.o.normal_smoothing > 0:
+            normal = smooth_normals(depth.reshape(H, W), normal.reshape(H, W, 3),
+                                    self.o.normal_smoothing, self.o.normal_smoothing_depth)
+            normal = normal.reshape(-1, 3)
         if full is not None and full.shape != (H, W):
             depth, normal, cost, weak = self._plane_upsample(st, full, depth, normal, cost, weak)
             H, W = full.shape
