@@ -195,6 +195,25 @@ def test_dynamic_test_is_what_thins_noisy_maps(exact, tmp_path):
     assert len(plain) > 1.25 * len(strict)
 
 
+def test_report_counts_what_the_candidates_pass(exact, tmp_path):
+    """fuse_report's consistency: exact maps agree to rounding (reprojection under a pixel,
+    depth and normal terms near 0); depth noise shows in the depth term alone."""
+    def consistency(root, name):
+        out = fuse(root, tmp_path / name / "c.ply")
+        return json.loads((out.parent / "fuse_report.json").read_text())["consistency"]
+
+    exact_c = consistency(exact[0], "exact")
+    noisy_c = consistency(_noisy_copy(exact, tmp_path, 0.005), "noisy")
+    for c in (exact_c, noisy_c):
+        assert c["candidates"] > 0 and c["consistent_pairs"] > 0
+        assert 0 < c["consistent_share"] <= 1 and 0 < c["kept_share_of_consistent"] <= 1
+    assert exact_c["mean_terms"]["reprojection"] < 1
+    assert exact_c["mean_terms"]["depth"] < 0.1 and exact_c["mean_terms"]["normal"] < 1e-3
+    assert noisy_c["mean_terms"]["depth"] > 5 * exact_c["mean_terms"]["depth"]
+    assert noisy_c["mean_terms"]["normal"] < 1e-3
+    assert noisy_c["kept_share_of_consistent"] < exact_c["kept_share_of_consistent"]
+
+
 def _colours(path) -> np.ndarray:
     from colmask.dense.ply import _VERTEX
 

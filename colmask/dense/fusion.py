@@ -114,6 +114,21 @@ class _Maps:
         return self._rgb
 
 
+def _consistency(tally: dict, term_sums: np.ndarray) -> dict:
+    """fuse_report's ``consistency``: the share of candidates with a consistent source, the
+    share of those kept, and the mean of each term of APD's dynamic score over the
+    consistent (candidate, source) pairs (docs/dense.md, "The dynamic-consistency test")."""
+    pairs = max(tally["pairs"], 1)
+    return {
+        "candidates": tally["candidates"],
+        "consistent_share": round(tally["consistent"] / max(tally["candidates"], 1), 4),
+        "kept_share_of_consistent": round(tally["kept"] / max(tally["consistent"], 1), 4),
+        "consistent_pairs": tally["pairs"],
+        "mean_terms": {name: round(float(v) / pairs, 4) for name, v in
+                       zip(("reprojection", "depth", "normal"), term_sums, strict=True)},
+    }
+
+
 def reference_path(cloud: Path) -> Path:
     """``<cloud>.ref.npz``: each fused point's reference image and pixel (module docstring)."""
     return Path(cloud).with_suffix(".ref.npz")
@@ -182,6 +197,9 @@ def fuse(
     map_size: dict[int, tuple[int, int]] = {}
     position = {v.index: i for i, v in enumerate(have)}  # index into the sidecar's names
     per_image = {}
+    # what the candidates pass, and the dynamic test's terms over the consistent pairs
+    tally = {"candidates": 0, "consistent": 0, "kept": 0, "pairs": 0}
+    term_sums = np.zeros(3)  # reprojection px, 200 relative depth, 10 angle rad
     cos_max = np.cos(np.radians(o.max_normal_error_deg))
     with timer("fusion"):
         for view in progress(have, desc="fuse", total=len(have)):
@@ -230,8 +248,11 @@ def fuse(
                     & (cos > cos_max)
                 )
                 count += good
-                dyn += np.where(good, np.exp(-(reproj + 200 * rel + 10 * np.arccos(cos))), 0)
                 g = np.nonzero(good)[0]
+                terms = np.stack([reproj[g], 200 * rel[g], 10 * np.arccos(cos[g])])
+                dyn[g] += np.exp(-terms.sum(0))
+                term_sums += terms.sum(1)
+                tally["pairs"] += len(g)
                 rgb_sum[g] += src.rgb[vc[g], uc[g]]
                 if o.average:
                     X_sum[g] += X_s[g]
@@ -249,6 +270,9 @@ def fuse(
                     used[j] = ~maps(ws.views[j]).valid
                 used[j][vc[sel], uc[sel]] = True
             used[view.index][ys[keep], xs[keep]] = True
+            tally["candidates"] += len(z)
+            tally["consistent"] += int((count >= o.min_consistent).sum())
+            tally["kept"] += int(keep.sum())
             views = (count + 1)[:, None]  # the reference and its supporting sources
             if o.average:
                 X = X_sum / views
@@ -277,6 +301,7 @@ def fuse(
         "peak_rss_mib": peak_rss_mib(),
         **(masks.report() if masks is not None else {"masks": None}),
         "missing_depth_maps": missing,
+        "consistency": _consistency(tally, term_sums),
         "options": dataclasses.asdict(o),
         "per_image": per_image,
         "cloud": str(out_ply),
