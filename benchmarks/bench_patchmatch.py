@@ -4,6 +4,7 @@
     python benchmarks/bench_patchmatch.py -o /tmp/bench_pm --preset fast --threads 2
     python benchmarks/bench_patchmatch.py -o /tmp/bench_pm --preset fast --compile
     python benchmarks/bench_patchmatch.py -o /tmp/bench_pm --preset paper --repeat 1 --seed 1
+    python benchmarks/bench_patchmatch.py -o /tmp/bench_pm --preset paper --kernel torch
 
 The sequence is crane-easy's whole trajectory in ``--frames`` frames, as in
 ``bench_mvs.py --frames 12``, with its undistorted workspace built from the true
@@ -36,6 +37,8 @@ def main() -> int:
     parser.add_argument("--preset", default="fast")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--compile", action="store_true")
+    parser.add_argument("--kernel", choices=("auto", "native", "torch"),
+                        help="PatchMatchOptions.kernel (colmask mvs --kernel); default: auto")
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--seed", type=int, default=0,
                         help="PatchMatchOptions.seed (colmask mvs --seed): the run-to-run spread")
@@ -62,6 +65,8 @@ def main() -> int:
         options = replace(options, compile=True)
     if args.seed:
         options = replace(options, seed=args.seed)
+    if args.kernel:
+        options = replace(options, kernel=args.kernel)
     ws = read_workspace(ws_dir)
     view = ws.views[args.view]
     ranked = rank_sources(ws, view, ViewSelectionOptions(max_candidates=options.max_candidates,
@@ -99,7 +104,8 @@ def main() -> int:
     ok = (result.depth > 0) & (truth > 0)
     within = np.abs(result.depth[ok] - truth[ok]) / truth[ok] < 0.01
     print(f"{args.preset} {view.width}x{view.height} threads={args.threads} "
-          f"compile={args.compile}: {best[0]:.2f} s wall, {best[1]:.2f} CPU-s per image "
+          f"compile={args.compile} kernel={pm.native and 'native' or 'torch'}: "
+          f"{best[0]:.2f} s wall, {best[1]:.2f} CPU-s per image "
           f"(best of {args.repeat}; first run {warm:.1f} s); valid {ok.mean():.3f}, "
           f"within 1 % of GT {within.sum() / max((truth > 0).sum(), 1):.3f}")
     return 0

@@ -250,7 +250,7 @@ def test_a_failing_compiler_falls_back_to_the_eager_cost(plane, monkeypatch):
     monkeypatch.setattr(torch, "compile", broken)
     with pytest.warns(UserWarning, match="torch.compile failed.*no C.. compiler"):
         fallen = _estimate(root, 0, dataclasses.replace(QUICK, compile=True))[0]
-    eager = _estimate(root, 0, QUICK)[0]
+    eager = _estimate(root, 0, dataclasses.replace(QUICK, kernel="torch"))[0]
     assert np.array_equal(fallen.depth, eager.depth)
 
 

@@ -9,7 +9,7 @@ from colmask.cli.common import add_mask_margin, add_overwrite, add_preset
 
 
 def add_parser(subparsers) -> None:
-    from colmask.dense.patchmatch import PRESETS
+    from colmask.dense.patchmatch import KERNELS, PRESETS
 
     parser = subparsers.add_parser(
         "mvs",
@@ -54,6 +54,13 @@ def add_parser(subparsers) -> None:
         "torch's cache)",
     )
     parser.add_argument(
+        "--kernel", choices=KERNELS,
+        help="the matching cost's implementation: 'native' is a C loop built on first use with "
+        "the system C compiler (CPU only, about twice as fast), 'torch' the PyTorch code (CPU "
+        "and CUDA); 'auto' takes native on the CPU where it builds (default: auto; "
+        "docs/dense.md, 'The native kernel')",
+    )
+    parser.add_argument(
         "--seed", type=int,
         help="base of the per-image random seeds (default 0; image i is seeded by SEED and i): "
         "a run with another seed shows the run-to-run spread of the results",
@@ -88,6 +95,7 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         mask_margin=args.mask_margin,
         normal_smoothing=args.normal_smoothing,
+        kernel=args.kernel,
     )
     report_path = Path(args.dense) / "mvs_report.json"
     if report_path.is_file():

@@ -25,6 +25,7 @@ def run(
     seed: int | None = None,
     mask_margin: float | None = None,
     normal_smoothing: int | None = None,
+    kernel: str | None = None,
 ) -> Path:
     """Depth and normal maps for every image of ``workspace``; returns ``workspace/stereo``.
 
@@ -37,7 +38,8 @@ def run(
     ``mask_margin`` how far the built-in backend grows the masks' occluders, px at a
     640 px longest side (default ``colmask.dense.masks.MASK_MARGIN``);
     ``normal_smoothing`` its normal smoothing radius, px at the matching scale (default
-    the preset's; 0 = the planes' own normals).
+    the preset's; 0 = the planes' own normals); ``kernel`` its matching cost's implementation
+    (``auto``, ``native`` or ``torch``; default ``auto``: native on the CPU where it builds).
     """
     from colmask import plugins
 
@@ -57,6 +59,8 @@ def run(
         options["mask_margin"] = mask_margin
     if normal_smoothing is not None:
         options["normal_smoothing"] = normal_smoothing
+    if kernel is not None:
+        options["kernel"] = kernel
     try:
         instance = cls(**options)
     except TypeError as exc:

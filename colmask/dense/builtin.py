@@ -33,7 +33,15 @@ from typing import Any
 import numpy as np
 
 from colmask.dense.masks import MASK_MARGIN, DenseMasks
-from colmask.dense.patchmatch import PRESETS, DepthResult, FrameCache, PatchMatch, PatchMatchOptions
+from colmask.dense.patchmatch import (
+    KERNELS,
+    PRESETS,
+    DepthResult,
+    FrameCache,
+    PatchMatch,
+    PatchMatchOptions,
+    resolve_kernel,
+)
 from colmask.dense.views import ViewSelectionOptions, depth_range, rank_sources, require_points
 from colmask.dense.workspace import View, Workspace, read_workspace
 from colmask.depth_maps import depth_map_path, normal_map_path, read_array, write_array
@@ -284,6 +292,7 @@ class PatchMatchBackend(MVSBackend):
         seed: int | None = None,
         mask_margin: float = MASK_MARGIN,
         normal_smoothing: int | None = None,
+        kernel: str | None = None,
     ) -> None:
         if options is None:
             if preset not in PRESETS:
@@ -301,6 +310,10 @@ class PatchMatchBackend(MVSBackend):
                     f"--normal-smoothing needs 0 or more px, got {normal_smoothing}"
                 )
             options = dataclasses.replace(options, normal_smoothing=int(normal_smoothing))
+        if kernel is not None:
+            if kernel not in KERNELS:
+                raise ColmaskError(f"unknown --kernel {kernel!r}; valid: {', '.join(KERNELS)}")
+            options = dataclasses.replace(options, kernel=kernel)
         if jobs is not None and jobs < 1:
             raise ColmaskError(f"--jobs needs a positive count, got {jobs}")
         if compile and jobs is not None and jobs > 1:
@@ -352,7 +365,10 @@ class PatchMatchBackend(MVSBackend):
         if device.type == "cuda":
             torch.cuda.reset_peak_memory_stats(device)
         timer = StageTimer()
+        # the kernel is chosen (and the native one built) here, once, not in every job
         o = self.options
+        o = dataclasses.replace(o, kernel=resolve_kernel(
+            "torch" if o.compile and o.kernel == "auto" else o.kernel, device))
         with timer("read_model"):
             ws = read_workspace(workspace)
             if self.fixed_range is None:
@@ -437,6 +453,7 @@ class PatchMatchBackend(MVSBackend):
             "device": str(device),
             "threads": torch.get_num_threads() if device.type == "cpu" else None,
             "jobs": jobs,
+            "kernel": o.kernel,
             **(masks.report() if masks is not None else {"masks": None}),
             "skipped": skipped,
             "size": [ws.views[0].width, ws.views[0].height],

@@ -30,6 +30,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from colmask.dense import native
 from colmask.dense.masks import DenseMasks
 from colmask.dense.workspace import View, Workspace
 
@@ -49,6 +50,9 @@ class PatchMatchOptions:
     sparse_window: bool = False  # keep every other window sample (checkerboard): half the cost
     affine_window: bool = True  # first-order warp per window; False: exact (docs/dense.md)
     compile: bool = False  # torch.compile the NCC and the affine grid (needs a C++ compiler)
+    # the matching cost's implementation: "native" = ncc.c on the CPU (built on first use),
+    # "torch" = PyTorch (the CUDA path), "auto" = native on the CPU where it builds
+    kernel: str = "auto"
     anchor_radius: int = 5  # px, weak-pixel anchor window radius (Table A1: 5)
     anchor_step: int = 5  # px, anchor window increment (Table A1: 5) -> 3 x 3 samples
     sigma_spatial: float = 5.0  # px, bilateral NCC weight (Table A1: 5)
@@ -331,6 +335,30 @@ def smooth_normals(depth: torch.Tensor, normal: torch.Tensor, radius: int,
     return torch.where((depth > 0)[..., None], smoothed, normal)
 
 
+KERNELS = ("auto", "native", "torch")  # PatchMatchOptions.kernel, colmask mvs --kernel
+
+
+def resolve_kernel(kernel: str, device: torch.device) -> str:
+    """"native" or "torch" for ``PatchMatchOptions.kernel`` on ``device``; "auto" falls back to
+    "torch" with a warning where the native kernel does not build, "native" raises."""
+    if kernel not in KERNELS:
+        raise ValueError(f"unknown PatchMatch kernel {kernel!r}; valid: {', '.join(KERNELS)}")
+    if kernel == "torch" or (kernel == "auto" and device.type != "cpu"):
+        return "torch"
+    if device.type != "cpu":
+        raise native.NativeUnavailable(f"the native kernel runs on the CPU, not {device}")
+    if kernel == "native":
+        native.load()
+    elif not native.available():
+        try:
+            native.load()
+        except native.NativeUnavailable as exc:
+            warnings.warn(f"{exc}; PatchMatch's cost runs in PyTorch, several times slower",
+                          stacklevel=3)
+        return "torch"
+    return "native"
+
+
 def _compiled(fn):
     """``fn`` through torch.compile (dynamic shapes); eager ``fn`` from the first call on
     where compiling fails (no C++ compiler, an unsupported platform), with a warning."""
@@ -356,6 +384,9 @@ class PatchMatch:
     def __init__(self, options: PatchMatchOptions, device: str | torch.device = "cpu") -> None:
         self.o = options
         self.device = torch.device(device)
+        # torch.compile works on the PyTorch cost: asking for it chooses that kernel
+        kernel = "torch" if options.compile and options.kernel == "auto" else options.kernel
+        self.native = resolve_kernel(kernel, self.device) == "native"
         self.window = torch.as_tensor(
             window_offsets(options.window_radius, options.window_step, options.sparse_window),
             device=self.device,
@@ -369,6 +400,7 @@ class PatchMatch:
         self.anchor_window = torch.as_tensor(
             window_offsets(options.anchor_radius, options.anchor_step), device=self.device
         )
+        self.window_f, self.anchor_window_f = self.window.float(), self.anchor_window.float()
         # [S x 3] rows (1, dx, dy) of each window, for the affine warp
         self.window_basis, self.anchor_basis = (
             torch.cat([torch.ones(len(w), 1, device=self.device), w.float()], 1)
@@ -462,6 +494,8 @@ class PatchMatch:
                 d = _resize_nearest(d, s.shape)
             self.src_depth.append(d)
         self.geometric = depths is not None
+        # the native kernel samples each source as pairs of horizontal neighbours
+        self.pairs = [native.pair_image(s.gray) for s in srcs] if self.native else None
 
     def _random_hypotheses(
         self, st: _Reference, idx: torch.Tensor, k: int
@@ -622,24 +656,63 @@ class PatchMatch:
         running along them, the layout ``affine_grid`` and ``ncc_cost`` take. Returns [N x K]."""
         depth = depth.T.contiguous()  # [K x N]
         normal = normal.transpose(0, 1).contiguous()  # [K x N x 3]
-        k, n = depth.shape
         rays = st.rays[idx]  # [N x 3]
         # plane n.X + d = 0 through X = z K^-1 p; m = n / d as a row vector times K_r^-1
         d = -depth * (normal * rays).sum(-1)  # [K x N]
         mK = (normal / d.clamp_min(1e-9)[..., None]) @ st.K_inv  # [K x N x 3]
+        anchors = st.anchors[idx].T if deformable else None  # [A x N], -1 = none
+        if anchors is not None and not (anchors >= 0).any():
+            anchors = None
+        view_costs = self._view_costs_native if self.native else self._view_costs_torch
+        costs, valids = [], []
+        for v, (c, ok, flat) in enumerate(view_costs(st, idx, depth, mK, anchors)):
+            if self.geometric and self.src_depth[v] is not None:
+                wdt = self.srcs[v].shape[1]
+                c = c + self.o.geometric_weight * self._reprojection_error(
+                    st, v, idx, flat % wdt, flat // wdt, flat, ok
+                )
+            costs.append(c)
+            valids.append(ok)
+        cost = torch.stack(costs, -1)  # [K x N x V]
+        valid = torch.stack(valids, -1)
+        agg = self._aggregate(cost, valid, it, depth, st)
+        # a plane seen from behind (n . ray >= 0) is no hypothesis at all
+        return torch.where(d > 1e-9, agg, torch.full_like(agg, math.inf)).T
 
+    def _view_costs_native(self, st, idx, depth, mK, anchors):
+        """Per source view: cost [K x N] (Eq. 19 with ``anchors`` [A x N]), Eq. 17's validity
+        [K x N] and the projected centre's source pixel [K x N] (flat), from ncc.c."""
+        w_all, wr_all, var_all = self._window_stats(st, "centre")
+        ref = w_all[:, idx], wr_all[:, idx], var_all[idx]
+        px, py = st.x[idx].float(), st.y[idx].float()
+        anchor_args = None
+        if anchors is not None:
+            a = anchors.clamp_min(0)
+            na, n = a.shape
+            wa_all, wra_all, vara_all = self._window_stats(st, "anchor")
+            fa = a.reshape(-1)  # [A*N] anchor pixels
+            anchor_args = (
+                torch.where(anchors >= 0, st.x[a], -1).float(), st.y[a].float(),
+                self.anchor_window_f, *(t[:, fa].reshape(-1, na, n) for t in (wa_all, wra_all)),
+                vara_all[fa].reshape(na, n),
+            )
+        for v, src in enumerate(self.srcs):
+            yield native.view_cost(
+                self.pairs[v], src.valid, self.A[v], self.b[v], px, py, depth, mK, self.window_f,
+                *ref, anchor_args,
+                centre_weight=self.o.centre_weight, exact=not self.o.affine_window,
+            )
+
+    def _view_costs_torch(self, st, idx, depth, mK, anchors):
+        """``_view_costs_native`` in PyTorch: the reference, and the path on CUDA."""
+        k, n = depth.shape
         # reference side: the centre window, and for weak pixels with anchors, 3 x 3 anchor windows
         w_all, wr_all, var_all = self._window_stats(st, "centre")
         w, wr, var_r = w_all[:, idx], wr_all[:, idx], var_all[idx]
         px, py = st.x[idx].float(), st.y[idx].float()
         pix = torch.stack([px, py, torch.ones_like(px)], 1)  # [N x 3]
-        anchors = None
-        if deformable:
-            anchors = st.anchors[idx].T  # [A x N], -1 = none
-            has = anchors >= 0
-            if not has.any():
-                anchors = None
         if anchors is not None:
+            has = anchors >= 0
             a = anchors.clamp_min(0)
             na, nw = len(anchors), len(self.anchor_window)
             wa_all, wra_all, vara_all = self._window_stats(st, "anchor")
@@ -653,7 +726,7 @@ class PatchMatch:
             has_f = has[:, None].float()  # [A x 1 x N]
             n_anchor = has_f.sum(0)  # [1 x N]
         s0 = len(self.window)
-        if not self.o.affine_window:  # offsets [S x N] of every sample from p, for the exact warp
+        if not self.o.affine_window:  # offsets [S x N] of every sample from p, exact warp
             qx = px[:, None] + self.window[None, :, 0]
             qy = py[:, None] + self.window[None, :, 1]
             if anchors is not None:
@@ -663,7 +736,6 @@ class PatchMatch:
                 qy = torch.cat([qy, st.y[flat_a] + off[None, :, 1]], 1)
             dx, dy = (qx - px[:, None]).T, (qy - py[:, None]).T
 
-        costs, valids = [], []
         for v, src in enumerate(self.srcs):
             # H = A - b mK^T, the plane-induced homography into normalised source coordinates;
             # its value at the centre, H p = A p + b / z, needs no 3 x 3 per hypothesis
@@ -699,17 +771,7 @@ class PatchMatch:
             inside = (zc > 1e-8) & (sx >= 0) & (sx < wdt) & (sy >= 0) & (sy < h)
             flat = sy.clamp(0, h - 1) * wdt + sx.clamp(0, wdt - 1)
             ok = inside & src.valid.reshape(-1)[flat]
-            if self.geometric and self.src_depth[v] is not None:
-                c = c + self.o.geometric_weight * self._reprojection_error(
-                    st, v, idx, sx, sy, flat, ok
-                )
-            costs.append(c)
-            valids.append(ok)
-        cost = torch.stack(costs, -1)  # [K x N x V]
-        valid = torch.stack(valids, -1)
-        agg = self._aggregate(cost, valid, it, depth, st)
-        # a plane seen from behind (n . ray >= 0) is no hypothesis at all
-        return torch.where(d > 1e-9, agg, torch.full_like(agg, math.inf)).T
+            yield c, ok, flat
 
     def _warp(self, gray, H, num_c, dx, dy) -> torch.Tensor:
         """Source samples [S x K x N] of ``gray`` through the homographies H [K x N x 3 x 3]

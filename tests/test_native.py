@@ -1,0 +1,224 @@
+"""The native matching cost (colmask/dense/ncc.c) against the PyTorch one, and its build."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+
+import numpy as np
+import pytest
+import torch
+import toy_dense_scene as toy
+
+from colmask.cli import main
+from colmask.dense import native
+from colmask.dense.builtin import PatchMatchBackend
+from colmask.dense.masks import DenseMasks
+from colmask.dense.patchmatch import (
+    PRESETS,
+    FrameCache,
+    PatchMatch,
+    _Reference,
+    resolve_kernel,
+)
+from colmask.dense.views import ViewSelectionOptions, depth_range, rank_sources
+from colmask.dense.workspace import read_workspace
+from colmask.errors import ColmaskError
+
+needs_cc = pytest.mark.skipif(shutil.which(os.environ.get("CC", "cc")) is None,
+                              reason="needs a C compiler")
+
+
+@pytest.fixture(scope="module")
+def plane(tmp_path_factory):
+    root = tmp_path_factory.mktemp("plane")
+    gt = toy.build(root, size=(128, 96), n_views=4, box=False, occluder=True)
+    return root, gt
+
+
+@pytest.fixture
+def fresh_library(monkeypatch, tmp_path):
+    """An empty build cache and no loaded library; both restored afterwards."""
+    monkeypatch.setenv("COLMASK_CACHE", str(tmp_path / "cache"))
+    native._load.cache_clear()
+    yield tmp_path / "cache"
+    native._load.cache_clear()
+
+
+def _hypotheses(plane, kernel, affine, geometric=False):
+    """PatchMatch with ``kernel`` set up on view 0 of the toy plane at full scale, 40 % of the
+    pixels weak (with anchors), and 8 hypotheses per pixel: 4 random, 4 near the true plane.
+    The random streams are seeded alike for both kernels, so both see the same hypotheses."""
+    root, gt = plane
+    ws = read_workspace(root)
+    view = ws.views[0]
+    cache = FrameCache(ws, DenseMasks(ws, root / "masks", margin=0), torch.device("cpu"), 8)
+    sources = [i for i, _ in rank_sources(ws, view, ViewSelectionOptions())[:4]]
+    options = dataclasses.replace(PRESETS["paper"], affine_window=affine, kernel=kernel)
+    pm = PatchMatch(options, "cpu")
+    pm.gen = torch.Generator().manual_seed(0)
+    st = _Reference(cache.get(view, 1), depth_range(ws, view), torch.device("cpu"))
+    depths = None
+    if geometric:
+        depths = [gt["views"][i]["depth"].astype(np.float32) for i in sources]
+    pm._setup_sources(st, [cache.get(ws.views[i], 1) for i in sources], depths)
+    st.weak = torch.rand(st.H * st.W, generator=torch.Generator().manual_seed(3)) < 0.4
+    pm._find_anchors(st, 1)
+    idx = st.valid.nonzero().squeeze(1)
+    depth, normal = pm._random_hypotheses(st, idx, 8)
+    truth = torch.as_tensor(gt["views"][0]["depth"], dtype=torch.float32).reshape(-1)[idx]
+    noise = 1 + 0.01 * torch.randn(len(idx), 4, generator=torch.Generator().manual_seed(5))
+    depth[:, 4:] = truth[:, None] * noise
+    return pm, st, idx, depth, normal
+
+
+def _textured(pm, st, idx):
+    """[N] pixels whose centre window and every anchor window have a grey-level std above 1:
+    on flatter windows NCC divides float32 rounding noise by a near-zero variance, so the
+    two kernels' costs there differ by their order of operations."""
+    std_ok = pm._window_stats(st, "centre")[2][idx] > 1
+    anchor_var = pm._window_stats(st, "anchor")[2]
+    a = st.anchors[idx]
+    anchors_ok = ((a < 0) | (anchor_var[a.clamp_min(0)] > 1)).all(1)
+    return std_ok & anchors_ok
+
+
+@needs_cc
+@pytest.mark.parametrize("affine", [True, False])
+def test_native_cost_is_the_torch_cost(plane, affine):
+    """Per source view: the same Eq. 17 validity and source pixel, and the same cost (with
+    Eq. 19's anchors for the weak pixels) to float32 rounding on textured windows."""
+    pm_n, st_n, idx, depth, normal = _hypotheses(plane, "native", affine)
+    pm_t, st_t, _, _, _ = _hypotheses(plane, "torch", affine)
+    assert pm_n.native and not pm_t.native
+    depth_kn = depth.T.contiguous()
+    normal_kn = normal.transpose(0, 1).contiguous()
+    d = -depth_kn * (normal_kn * st_n.rays[idx]).sum(-1)
+    mK = (normal_kn / d.clamp_min(1e-9)[..., None]) @ st_n.K_inv
+    textured = _textured(pm_n, st_n, idx)
+    assert textured.float().mean() > 0.5
+    for deformable in (False, True):
+        anchors = st_n.anchors[idx].T if deformable else None
+        views = zip(pm_n._view_costs_native(st_n, idx, depth_kn, mK, anchors),
+                    pm_t._view_costs_torch(st_t, idx, depth_kn, mK, anchors), strict=True)
+        for (c_n, ok_n, flat_n), (c_t, ok_t, flat_t) in views:
+            assert (flat_n != flat_t).float().mean() < 1e-3  # rounding at half a pixel
+            same = (flat_n == flat_t) & ok_t
+            assert torch.equal(ok_n[flat_n == flat_t], ok_t[flat_n == flat_t])
+            both = same & textured[None]
+            assert both.float().mean() > 0.3
+            diff = (c_n - c_t)[both].abs()
+            # a source window nearly flat under an extreme plane keeps NCC ill-conditioned
+            # even where the reference window is textured: 0.03 % of these costs
+            assert float((diff < 2e-3).float().mean()) > 0.999
+            assert float(diff.median()) < 1e-5 and float(diff.mean()) < 1e-3
+
+
+@needs_cc
+def test_native_aggregated_cost_with_the_geometric_term(plane):
+    """``_evaluate`` end to end (views, geometric term, view selection): the kernels agree."""
+    pm_n, st_n, idx, depth, normal = _hypotheses(plane, "native", True, geometric=True)
+    pm_t, st_t, _, _, _ = _hypotheses(plane, "torch", True, geometric=True)
+    assert pm_n.geometric
+    cost_n = pm_n._evaluate(st_n, idx, depth, normal, 1)
+    cost_t = pm_t._evaluate(st_t, idx, depth, normal, 1)
+    textured = _textured(pm_n, st_n, idx)
+    finite = torch.isfinite(cost_t)
+    assert (torch.isfinite(cost_n) != finite).float().mean() < 1e-3
+    both = finite & torch.isfinite(cost_n) & textured[:, None]
+    close = (cost_n - cost_t).abs() < 1e-3
+    # a view at a mask edge that one kernel's rounding keeps and the other's drops moves the
+    # aggregate; everywhere else the aggregated costs agree
+    assert close[both].float().mean() > 0.995
+
+
+@needs_cc
+def test_native_and_torch_estimates_are_equally_accurate(plane):
+    root, gt = plane
+    truth = gt["views"][0]["depth"]
+    ws = read_workspace(root)
+    view = ws.views[0]
+    results = {}
+    for kernel in ("native", "torch"):
+        options = dataclasses.replace(PRESETS["fast"], scales=(2, 1), kernel=kernel)
+        cache = FrameCache(ws, DenseMasks(ws, root / "masks", margin=0), torch.device("cpu"), 8)
+        sources = [i for i, _ in rank_sources(ws, view, ViewSelectionOptions())[:4]]
+        frames = [cache.get(view, s) for s in options.scales]
+        srcs = [[cache.get(ws.views[i], s) for s in options.scales] for i in sources]
+        results[kernel] = PatchMatch(options, "cpu").estimate(frames, srcs,
+                                                              depth_range(ws, view), seed=1)
+    valid, error = {}, {}
+    for kernel, res in results.items():
+        ok = res.depth > 0
+        valid[kernel] = ok.mean()
+        error[kernel] = np.median(np.abs(res.depth[ok] - truth[ok]) / truth[ok])
+    print(valid, error)
+    assert min(valid.values()) > 0.6 and max(error.values()) < 0.02
+    # not the same maps: costs that differ in float rounding break near-ties differently,
+    # and propagation carries that on, as another seed would
+    assert abs(valid["native"] - valid["torch"]) < 0.05
+
+
+@needs_cc
+def test_library_is_built_once_into_the_cache(fresh_library):
+    lib = native.build()
+    assert lib.parent == fresh_library and lib.is_file()
+    built = lib.stat().st_mtime_ns
+    assert native.build() == lib and lib.stat().st_mtime_ns == built  # not rebuilt
+    assert [p.name for p in fresh_library.iterdir()] == [lib.name]  # no temporary left
+    assert native.available()
+
+
+def test_no_compiler_falls_back_to_torch_with_a_warning(fresh_library, monkeypatch):
+    monkeypatch.setenv("CC", "/nonexistent/cc")
+    with pytest.warns(UserWarning, match="no C compiler.*PyTorch"):
+        assert resolve_kernel("auto", torch.device("cpu")) == "torch"
+    with pytest.raises(native.NativeUnavailable, match="/nonexistent/cc"):
+        resolve_kernel("native", torch.device("cpu"))
+    assert resolve_kernel("torch", torch.device("cpu")) == "torch"
+
+
+def test_a_failing_build_is_reported(fresh_library, monkeypatch):
+    monkeypatch.setenv("CC", shutil.which("false") or "false")
+    with pytest.raises(native.NativeUnavailable, match="could not build ncc.c"):
+        native.load()
+    assert not any(fresh_library.glob("*.so"))
+
+
+@needs_cc
+def test_an_unwritable_cache_is_named(fresh_library, monkeypatch, tmp_path):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a folder")
+    monkeypatch.setenv("COLMASK_CACHE", str(blocker / "cache"))
+    with pytest.raises(native.NativeUnavailable, match="a-file.*COLMASK_CACHE"):
+        native.load()
+
+
+def test_native_needs_the_cpu():
+    with pytest.raises(native.NativeUnavailable, match="CPU"):
+        resolve_kernel("native", torch.device("meta"))
+    assert resolve_kernel("auto", torch.device("meta")) == "torch"
+    with pytest.raises(ValueError, match="valid: auto, native, torch"):
+        resolve_kernel("fortran", torch.device("cpu"))
+
+
+def test_backend_refuses_an_unknown_kernel(capsys):
+    with pytest.raises(ColmaskError, match="--kernel"):
+        PatchMatchBackend(kernel="fortran")
+    with pytest.raises(SystemExit):
+        main(["mvs", "ws", "--kernel", "fortran"])
+    assert "--kernel" in capsys.readouterr().err
+
+
+@needs_cc
+@pytest.mark.parametrize("kernel", ["native", "torch"])
+def test_the_report_names_the_kernel_used(plane, tmp_path, kernel):
+    root, _ = plane
+    work = tmp_path / "ws"
+    shutil.copytree(root, work)
+    quick = dataclasses.replace(PRESETS["fast"], scales=(2, 1), iterations=(1, 1))
+    PatchMatchBackend(options=quick, threads=1, kernel=kernel).run(work, work / "masks")
+    report = json.loads((work / "mvs_report.json").read_text())
+    assert report["kernel"] == kernel and report["options"]["kernel"] == kernel
