@@ -47,23 +47,24 @@ def fresh_library(monkeypatch, tmp_path):
     native._load.cache_clear()
 
 
-def _hypotheses(plane, kernel, affine, geometric=False):
-    """PatchMatch with ``kernel`` set up on view 0 of the toy plane at full scale, 40 % of the
-    pixels weak (with anchors), and 8 hypotheses per pixel: 4 random, 4 near the true plane.
-    The random streams are seeded alike for both kernels, so both see the same hypotheses."""
+def _hypotheses(plane, kernel, affine, geometric=False, sources=4):
+    """PatchMatch with ``kernel`` set up on view 0 of the toy plane at full scale with its
+    best ``sources``, 40 % of the pixels weak (with anchors), and 8 hypotheses per pixel: 4
+    random, 4 near the true plane. The random streams are seeded alike for both kernels, so
+    both see the same hypotheses."""
     root, gt = plane
     ws = read_workspace(root)
     view = ws.views[0]
     cache = FrameCache(ws, DenseMasks(ws, root / "masks", margin=0), torch.device("cpu"), 8)
-    sources = [i for i, _ in rank_sources(ws, view, ViewSelectionOptions())[:4]]
+    ranked = [i for i, _ in rank_sources(ws, view, ViewSelectionOptions())[:sources]]
     options = dataclasses.replace(PRESETS["paper"], affine_window=affine, kernel=kernel)
     pm = PatchMatch(options, "cpu")
     pm.gen = torch.Generator().manual_seed(0)
     st = _Reference(cache.get(view, 1), depth_range(ws, view), torch.device("cpu"))
     depths = None
     if geometric:
-        depths = [gt["views"][i]["depth"].astype(np.float32) for i in sources]
-    pm._setup_sources(st, [cache.get(ws.views[i], 1) for i in sources], depths)
+        depths = [gt["views"][i]["depth"].astype(np.float32) for i in ranked]
+    pm._setup_sources(st, [cache.get(ws.views[i], 1) for i in ranked], depths)
     st.weak = torch.rand(st.H * st.W, generator=torch.Generator().manual_seed(3)) < 0.4
     pm._find_anchors(st, 1)
     idx = st.valid.nonzero().squeeze(1)
@@ -85,52 +86,48 @@ def _textured(pm, st, idx):
     return std_ok & anchors_ok
 
 
+def _both_costs(plane, **kwargs):
+    """``_evaluate``'s cost [N x K] by each kernel, with the pixels both may be compared at."""
+    pm_n, st_n, idx, depth, normal = _hypotheses(plane, "native", **kwargs)
+    pm_t, st_t, _, _, _ = _hypotheses(plane, "torch", **kwargs)
+    assert pm_n.native and not pm_t.native
+    it = 1
+    return (pm_n._evaluate(st_n, idx, depth, normal, it),
+            pm_t._evaluate(st_t, idx, depth, normal, it), _textured(pm_n, st_n, idx))
+
+
 @needs_cc
 @pytest.mark.parametrize("affine", [True, False])
-def test_native_cost_is_the_torch_cost(plane, affine):
-    """Per source view: the same Eq. 17 validity and source pixel, and the same cost (with
-    Eq. 19's anchors for the weak pixels) to float32 rounding on textured windows."""
-    pm_n, st_n, idx, depth, normal = _hypotheses(plane, "native", affine)
-    pm_t, st_t, _, _, _ = _hypotheses(plane, "torch", affine)
-    assert pm_n.native and not pm_t.native
-    depth_kn = depth.T.contiguous()
-    normal_kn = normal.transpose(0, 1).contiguous()
-    d = -depth_kn * (normal_kn * st_n.rays[idx]).sum(-1)
-    mK = (normal_kn / d.clamp_min(1e-9)[..., None]) @ st_n.K_inv
-    textured = _textured(pm_n, st_n, idx)
-    assert textured.float().mean() > 0.5
-    for deformable in (False, True):
-        anchors = st_n.anchors[idx].T if deformable else None
-        views = zip(pm_n._view_costs_native(st_n, idx, depth_kn, mK, anchors),
-                    pm_t._view_costs_torch(st_t, idx, depth_kn, mK, anchors), strict=True)
-        for (c_n, ok_n, flat_n), (c_t, ok_t, flat_t) in views:
-            assert (flat_n != flat_t).float().mean() < 1e-3  # rounding at half a pixel
-            same = (flat_n == flat_t) & ok_t
-            assert torch.equal(ok_n[flat_n == flat_t], ok_t[flat_n == flat_t])
-            both = same & textured[None]
-            assert both.float().mean() > 0.3
-            diff = (c_n - c_t)[both].abs()
-            # a source window nearly flat under an extreme plane keeps NCC ill-conditioned
-            # even where the reference window is textured: 0.03 % of these costs
-            assert float((diff < 2e-3).float().mean()) > 0.999
-            assert float(diff.median()) < 1e-5 and float(diff.mean()) < 1e-3
+@pytest.mark.parametrize("geometric", [False, True])
+def test_native_cost_of_one_view_is_the_torch_cost(plane, affine, geometric):
+    """With one source the aggregate is that view's cost where Eq. 17 lets it count (+inf
+    elsewhere): the same validity, and the same cost (with Eq. 19's anchors for the weak
+    pixels, and the geometric term) to float32 rounding on textured windows."""
+    cost_n, cost_t, textured = _both_costs(plane, affine=affine, geometric=geometric,
+                                           sources=1)
+    finite = torch.isfinite(cost_t)
+    assert 0.5 < float(finite.float().mean()) < 1  # some hypotheses project outside or masked
+    assert (torch.isfinite(cost_n) != finite).float().mean() < 1e-3  # rounding at half a pixel
+    both = finite & torch.isfinite(cost_n) & textured[:, None]
+    assert both.float().mean() > 0.3
+    diff = (cost_n - cost_t)[both].abs()
+    # a source window nearly flat under an extreme plane keeps NCC ill-conditioned even
+    # where the reference window is textured: about 0.03 % of these costs
+    assert float((diff < 2e-3).float().mean()) > 0.999
+    assert float(diff.median()) < 1e-5 and float(diff.mean()) < 1e-3
 
 
 @needs_cc
-def test_native_aggregated_cost_with_the_geometric_term(plane):
-    """``_evaluate`` end to end (views, geometric term, view selection): the kernels agree."""
-    pm_n, st_n, idx, depth, normal = _hypotheses(plane, "native", True, geometric=True)
-    pm_t, st_t, _, _, _ = _hypotheses(plane, "torch", True, geometric=True)
-    assert pm_n.geometric
-    cost_n = pm_n._evaluate(st_n, idx, depth, normal, 1)
-    cost_t = pm_t._evaluate(st_t, idx, depth, normal, 1)
-    textured = _textured(pm_n, st_n, idx)
+@pytest.mark.parametrize("geometric", [False, True])
+def test_native_aggregated_cost_is_the_torch_cost(plane, geometric):
+    """Over all sources, with ACMM's view selection: the kernels agree."""
+    cost_n, cost_t, textured = _both_costs(plane, affine=True, geometric=geometric)
     finite = torch.isfinite(cost_t)
     assert (torch.isfinite(cost_n) != finite).float().mean() < 1e-3
     both = finite & torch.isfinite(cost_n) & textured[:, None]
     close = (cost_n - cost_t).abs() < 1e-3
-    # a view at a mask edge that one kernel's rounding keeps and the other's drops moves the
-    # aggregate; everywhere else the aggregated costs agree
+    # a view at a mask edge that one kernel's rounding keeps and the other's drops moves
+    # the aggregate; everywhere else the aggregated costs agree
     assert close[both].float().mean() > 0.995
 
 

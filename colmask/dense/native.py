@@ -26,6 +26,7 @@ from concurrent.futures import ThreadPoolExecutor
 from functools import cache
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from colmask.errors import ColmaskError
@@ -99,11 +100,11 @@ def _load() -> ctypes.CDLL | NativeUnavailable:
         lib = ctypes.CDLL(str(path))
     except OSError as exc:
         return NativeUnavailable(f"cannot load {path}: {exc}")
-    p, i64 = ctypes.c_void_p, ctypes.c_int64
-    lib.colmask_view_cost.argtypes = [p, p, i64, i64, p, p, p, p, p, p, i64, i64, p, i64, p, p,
-                                      p, i64, p, p, p, i64, p, p, p, ctypes.c_float,
-                                      ctypes.c_int32, p, p, p]
-    lib.colmask_view_cost.restype = None
+    p, i64, f32 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_float
+    lib.colmask_cost.argtypes = [p, i64, p, f32, f32, p, i64, i64, p, p, i64, i64, p, i64, p,
+                                 p, p, i64, p, p, i64, p, p, p, f32, ctypes.c_int32, f32, f32,
+                                 f32, p, p, p]
+    lib.colmask_cost.restype = ctypes.c_int
     return lib
 
 
@@ -134,64 +135,109 @@ def _c(t: torch.Tensor, dtype=torch.float32) -> torch.Tensor:
     return t.detach().to(dtype).contiguous()
 
 
-def pair_image(gray: torch.Tensor) -> torch.Tensor:
-    """[H x W x 2] float32: each pixel's grey level beside its right neighbour's (its own in
-    the last column), the source image as ``view_cost`` samples it: one 64-bit load fetches
-    both pixels of a bilinear row."""
-    gray = _c(gray)
-    return torch.stack([gray, torch.cat([gray[:, 1:], gray[:, -1:]], 1)], -1).contiguous()
+def fixed_image(gray: torch.Tensor) -> np.ndarray:
+    """[H x (W + 1)] uint16: grey levels 0-255 times 256, the last column repeated, as
+    ``ncc.c`` samples a source (one 32-bit load fetches a pixel and its right neighbour).
+    Exact for colmask's images: integer grey levels and their INTER_AREA means over 2 x 2
+    or 4 x 4 pixels are multiples of 1/16; other values are rounded to 1/256."""
+    g = np.asarray(gray.detach().cpu(), dtype=np.float32)
+    g = np.concatenate([g, g[:, -1:]], 1)
+    return np.ascontiguousarray(np.clip(np.rint(g * 256), 0, 65535).astype(np.uint16))
 
 
-def view_cost(pairs, valid, A, b, px, py, depth, mk, window, w, wr, var_r, anchors=None, *,
-              centre_weight: float = 0.25, exact: bool = False):
-    """One source view's cost [K x N], Eq. 17 validity [K x N] (bool) and nearest source pixel
-    [K x N] (flat index, clamped) for the hypotheses ``depth`` [K x N], ``mk`` [K x N x 3] at
-    the pixels ``px``, ``py`` [N]; the arguments as ``ncc.c`` takes them (its header comment).
-    ``anchors``: None, or (ax, ay [A x N] anchor pixels, -1 = none; their window [Sa x 2];
-    awt, awr [Sa x A x N]; avar [A x N]). Calls on more than ``MIN_CHUNK`` pixels per thread
-    are split over ``torch.get_num_threads()`` threads (ctypes releases the GIL)."""
+class SourceView(ctypes.Structure):
+    """ncc.c's SourceView: one source image as ``cost`` reads it."""
+
+    _fields_ = [("grey", ctypes.c_void_p), ("valid", ctypes.c_void_p),
+                ("depth", ctypes.c_void_p), ("h", ctypes.c_int64), ("w", ctypes.c_int64),
+                ("A", ctypes.c_float * 9), ("b", ctypes.c_float * 3),
+                ("K_inv", ctypes.c_float * 9), ("R", ctypes.c_float * 9),
+                ("t", ctypes.c_float * 3)]
+
+
+class SourceViews:
+    """The sources of one reference as a ctypes array, with the tensors it points into."""
+
+    MAX = 64  # ncc.c's bound on the views aggregated at once
+
+    def __init__(self, views: list[dict]) -> None:
+        if len(views) > self.MAX:
+            raise ValueError(f"the native kernel aggregates at most {self.MAX} source views")
+        self.keep: list = []
+        self.array = (SourceView * len(views))()
+        for out, v in zip(self.array, views, strict=True):
+            grey, valid = fixed_image(v["gray"]), _c(v["valid"], torch.uint8)
+            depth = None if v["depth"] is None else _c(v["depth"])
+            self.keep += [t for t in (grey, valid, depth) if t is not None]
+            out.grey, out.valid = grey.ctypes.data, valid.data_ptr()
+            out.depth = None if depth is None else depth.data_ptr()
+            out.h, out.w = valid.shape
+            for name in ("A", "b", "K_inv", "R", "t"):
+                values = np.asarray(v[name], dtype=np.float32).ravel()
+                getattr(out, name)[:] = values.tolist()
+
+    def __len__(self) -> int:
+        return len(self.array)
+
+
+def cost(views: SourceViews, K_r, idx, row: int, depth, mk, window, stats, anchors=None, *,
+         centre_weight: float, exact: bool, good: float, depth_range: tuple[float, float],
+         geometric_weight: float, geometric_max_px: float) -> torch.Tensor:
+    """Aggregated cost [K x N] of the hypotheses ``depth`` [K x N], ``mk`` [K x N x 3] at the
+    reference pixels ``idx`` [N] (flat, ``row`` pixels a row) over ``views``, +inf where no
+    view counts (Eq. 17) or the depth is out of range: what ``PatchMatch._view_costs_torch``
+    and ``_aggregate`` compute. ``stats``: the centre window's (w, wr [S x HW], var [HW]) of
+    ``PatchMatch._window_stats``; ``anchors``: None, or (flat anchor pixels [A x N], -1 =
+    none; the anchor window [Sa x 2]; its stats likewise). The rest as ``ncc.c`` takes them
+    (its header comment). Calls on more than ``MIN_CHUNK`` pixels per thread are split over
+    ``torch.get_num_threads()`` threads (ctypes releases the GIL)."""
     lib = _library()
     k, n = depth.shape
-    h, wdt, _ = pairs.shape
-    if mk.shape != (k, n, 3) or px.shape != (n,) or w.shape != (len(window), n) \
-            or valid.shape != pairs.shape[:2]:
-        raise ValueError("native.view_cost: inconsistent shapes")
-    pairs, valid, window = _c(pairs), _c(valid, torch.uint8), _c(window)
-    A, b = _c(A), _c(b)
-    cost, ok = torch.empty(k, n), torch.empty(k, n, dtype=torch.uint8)
-    flat = torch.empty(k, n, dtype=torch.int64)
-    na = 0 if anchors is None else anchors[0].shape[0]
+    w, wr, var = (_c(t) for t in stats)
+    if mk.shape != (k, n, 3) or idx.shape != (n,) or w.shape[0] != len(window):
+        raise ValueError("native.cost: inconsistent shapes")
+    window, K_r, idx = _c(window), _c(torch.as_tensor(K_r)), _c(idx, torch.int64)
+    # ncc.c indexes with these unchecked: a bad index would read outside the arrays
+    if n and not (int(idx.min()) >= 0 and int(idx.max()) < w.shape[1]):
+        raise ValueError("native.cost: a reference pixel outside the image")
+    depth, mk = _c(depth), _c(mk)
+    na, a_idx, a_win, a_stats = 0, None, None, (None, None, None)
+    if anchors is not None:
+        a_idx, a_win, a_stats = anchors
+        na, a_idx, a_win = a_idx.shape[0], _c(a_idx, torch.int64), _c(a_win)
+        if a_idx.numel() and not (int(a_idx.min()) >= -1 and int(a_idx.max()) < w.shape[1]):
+            raise ValueError("native.cost: an anchor outside the image")
+        a_stats = tuple(_c(t) for t in a_stats)
+    out = torch.empty(k, n)
     threads = max(1, min(torch.get_num_threads(), n // MIN_CHUNK))
     bounds = [n * i // threads for i in range(threads + 1)]
+    lo, hi = depth_range
+
+    def ptr(t):
+        return None if t is None else t.data_ptr()
 
     def part(i: int) -> None:
-        lo, hi = bounds[i], bounds[i + 1]
-        cut = [_c(t[..., lo:hi]) for t in (px, py, depth, w, wr, var_r)]
-        cut.insert(3, _c(mk[:, lo:hi]))
-        if anchors is None:
-            a_cut, a_win = [None] * 5, None
-        else:
-            ax, ay, a_win, awt, awr, avar = anchors
-            a_cut, a_win = [_c(t[..., lo:hi]) for t in (ax, ay, awt, awr, avar)], _c(a_win)
-        out = [cost, ok, flat] if threads == 1 else [
-            torch.empty(k, hi - lo, dtype=t.dtype) for t in (cost, ok, flat)]
-
-        def ptr(t):
-            return None if t is None else t.data_ptr()
-
-        lib.colmask_view_cost(
-            pairs.data_ptr(), valid.data_ptr(), h, wdt, A.data_ptr(), b.data_ptr(),
-            *(ptr(t) for t in cut[:4]), k, hi - lo, window.data_ptr(), len(window),
-            *(ptr(t) for t in cut[4:]), na, ptr(a_cut[0]), ptr(a_cut[1]), ptr(a_win),
-            0 if a_win is None else len(a_win), *(ptr(t) for t in a_cut[2:]),
-            centre_weight, int(exact), *(ptr(t) for t in out))
+        a, b = bounds[i], bounds[i + 1]
+        cut = [_c(idx[a:b], torch.int64), _c(depth[:, a:b]), _c(mk[:, a:b])]
+        anchors_cut = None if a_idx is None else _c(a_idx[:, a:b], torch.int64)
+        scratch = torch.empty(len(views), k, b - a)
+        scratch_ok = torch.empty(len(views), k, b - a, dtype=torch.uint8)
+        res = out if threads == 1 else torch.empty(k, b - a)
+        status = lib.colmask_cost(
+            ctypes.addressof(views.array), len(views), K_r.data_ptr(), geometric_weight,
+            geometric_max_px, ptr(cut[0]), row, w.shape[1], ptr(cut[1]), ptr(cut[2]), k,
+            b - a, window.data_ptr(), len(window), ptr(w), ptr(wr), ptr(var), na,
+            ptr(anchors_cut), ptr(a_win), 0 if a_win is None else len(a_win),
+            *(ptr(t) for t in a_stats), centre_weight, int(exact), good, lo, hi,
+            scratch.data_ptr(), scratch_ok.data_ptr(), res.data_ptr())
+        if status != 0:
+            raise MemoryError("the native kernel could not allocate its block buffers")
         if threads > 1:
-            for dst, src in zip((cost, ok, flat), out, strict=True):
-                dst[:, lo:hi] = src
+            out[:, a:b] = res
 
     if threads == 1:
         part(0)
     else:
         with ThreadPoolExecutor(threads) as pool:
             list(pool.map(part, range(threads)))
-    return cost, ok.bool(), flat
+    return out

@@ -336,6 +336,7 @@ def smooth_normals(depth: torch.Tensor, normal: torch.Tensor, radius: int,
 
 
 KERNELS = ("auto", "native", "torch")  # PatchMatchOptions.kernel, colmask mvs --kernel
+NATIVE_BATCH = 1 << 16  # pixels per native call: ~25 MB of hypotheses and scratch at K = 12
 
 
 def resolve_kernel(kernel: str, device: torch.device) -> str:
@@ -494,8 +495,14 @@ class PatchMatch:
                 d = _resize_nearest(d, s.shape)
             self.src_depth.append(d)
         self.geometric = depths is not None
-        # the native kernel samples each source as pairs of horizontal neighbours
-        self.pairs = [native.pair_image(s.gray) for s in srcs] if self.native else None
+        self.native_views = None
+        if self.native:  # each source as ncc.c reads it
+            self.native_views = native.SourceViews([
+                {"gray": s.gray, "valid": s.valid, "depth": d, "A": A,
+                 "b": b, "K_inv": np.linalg.inv(s.K), "R": R, "t": t}
+                for s, d, A, b, (R, t) in zip(srcs, self.src_depth, self.A, self.b, self.rel,
+                                              strict=True)
+            ])
 
     def _random_hypotheses(
         self, st: _Reference, idx: torch.Tensor, k: int
@@ -643,7 +650,8 @@ class PatchMatch:
             groups = [torch.arange(n, device=self.device)]
         for g, rows in enumerate(groups):
             s_total = len(self.window) + g * self.o.anchor_directions * len(self.anchor_window)
-            step = max(64, self.o.batch_elements // (k * s_total))
+            # ncc.c keeps no samples in memory: its batches only bound the per-call overhead
+            step = NATIVE_BATCH if self.native else max(64, self.o.batch_elements // (k * s_total))
             for start in range(0, len(rows), step):
                 r = rows[start : start + step]
                 out[r] = self._evaluate_batch(
@@ -663,48 +671,41 @@ class PatchMatch:
         anchors = st.anchors[idx].T if deformable else None  # [A x N], -1 = none
         if anchors is not None and not (anchors >= 0).any():
             anchors = None
-        view_costs = self._view_costs_native if self.native else self._view_costs_torch
-        costs, valids = [], []
-        for v, (c, ok, flat) in enumerate(view_costs(st, idx, depth, mK, anchors)):
-            if self.geometric and self.src_depth[v] is not None:
-                wdt = self.srcs[v].shape[1]
-                c = c + self.o.geometric_weight * self._reprojection_error(
-                    st, v, idx, flat % wdt, flat // wdt, flat, ok
-                )
-            costs.append(c)
-            valids.append(ok)
-        cost = torch.stack(costs, -1)  # [K x N x V]
-        valid = torch.stack(valids, -1)
-        agg = self._aggregate(cost, valid, it, depth, st)
+        if self.native:
+            agg = self._native_cost(st, idx, depth, mK, anchors, it)
+        else:
+            costs, valids = [], []
+            for v, (c, ok, flat) in enumerate(self._view_costs_torch(st, idx, depth, mK, anchors)):
+                if self.geometric and self.src_depth[v] is not None:
+                    wdt = self.srcs[v].shape[1]
+                    c = c + self.o.geometric_weight * self._reprojection_error(
+                        st, v, idx, flat % wdt, flat // wdt, flat, ok
+                    )
+                costs.append(c)
+                valids.append(ok)
+            agg = self._aggregate(torch.stack(costs, -1), torch.stack(valids, -1), it, depth, st)
         # a plane seen from behind (n . ray >= 0) is no hypothesis at all
         return torch.where(d > 1e-9, agg, torch.full_like(agg, math.inf)).T
 
-    def _view_costs_native(self, st, idx, depth, mK, anchors):
-        """Per source view: cost [K x N] (Eq. 19 with ``anchors`` [A x N]), Eq. 17's validity
-        [K x N] and the projected centre's source pixel [K x N] (flat), from ncc.c."""
-        w_all, wr_all, var_all = self._window_stats(st, "centre")
-        ref = w_all[:, idx], wr_all[:, idx], var_all[idx]
-        px, py = st.x[idx].float(), st.y[idx].float()
+    def _native_cost(self, st, idx, depth, mK, anchors, it):
+        """The aggregated cost [K x N] from ncc.c: ``_view_costs_torch``, the geometric term
+        and ``_aggregate`` in one call."""
         anchor_args = None
         if anchors is not None:
-            a = anchors.clamp_min(0)
-            na, n = a.shape
-            wa_all, wra_all, vara_all = self._window_stats(st, "anchor")
-            fa = a.reshape(-1)  # [A*N] anchor pixels
-            anchor_args = (
-                torch.where(anchors >= 0, st.x[a], -1).float(), st.y[a].float(),
-                self.anchor_window_f, *(t[:, fa].reshape(-1, na, n) for t in (wa_all, wra_all)),
-                vara_all[fa].reshape(na, n),
-            )
-        for v, src in enumerate(self.srcs):
-            yield native.view_cost(
-                self.pairs[v], src.valid, self.A[v], self.b[v], px, py, depth, mK, self.window_f,
-                *ref, anchor_args,
-                centre_weight=self.o.centre_weight, exact=not self.o.affine_window,
-            )
+            anchor_args = (anchors, self.anchor_window_f, self._window_stats(st, "anchor"))
+        return native.cost(
+            self.native_views, st.frame.K, idx, st.W, depth, mK, self.window_f,
+            self._window_stats(st, "centre"), anchor_args,
+            centre_weight=self.o.centre_weight, exact=not self.o.affine_window,
+            good=self._good_cost(it), depth_range=(st.lo, st.hi),
+            geometric_weight=self.o.geometric_weight if self.geometric else 0.0,
+            geometric_max_px=self.o.geometric_max_px,
+        )
 
     def _view_costs_torch(self, st, idx, depth, mK, anchors):
-        """``_view_costs_native`` in PyTorch: the reference, and the path on CUDA."""
+        """Per source view: cost [K x N] (Eq. 19 with ``anchors`` [A x N]), Eq. 17's validity
+        [K x N] and the projected centre's source pixel [K x N] (flat); ncc.c computes the
+        same on the CPU (``_native_cost``)."""
         k, n = depth.shape
         # reference side: the centre window, and for weak pixels with anchors, 3 x 3 anchor windows
         w_all, wr_all, var_all = self._window_stats(st, "centre")
@@ -809,12 +810,16 @@ class PatchMatch:
         )
         return err.clamp_max(self.o.geometric_max_px)
 
+    def _good_cost(self, it: int) -> float:
+        """View selection's threshold of a 'good' cost at pass ``it`` (ACMM: 0.8 exp(-i^2/90))."""
+        return self.o.good_cost * math.exp(-(it**2) / 90)
+
     def _aggregate(self, cost, valid, it, depth, st) -> torch.Tensor:
         """ACMM-style view selection: a view's weight is the likelihood of its good costs among
         the K hypotheses; the aggregated cost [K x N] is the weighted mean over the views valid
         for each hypothesis, +inf when none is (Eq. 17) or the depth is out of range.
         cost, valid: [K x N x V]; depth: [K x N]."""
-        good = 0.8 * math.exp(-(it**2) / 90) * self.o.good_cost / 0.8
+        good = self._good_cost(it)
         like = torch.where(
             valid & (cost < good), torch.exp(-(cost**2) / 0.18), torch.zeros_like(cost)
         )
