@@ -82,6 +82,8 @@ def main() -> int:
     parser.add_argument("--jobs", help="colmask mvs --jobs (default: the backend's)")
     parser.add_argument("--no-quality", action="store_true", help="speed only: skip fuse/eval")
     parser.add_argument("--compile", action="store_true", help="colmask mvs --compile")
+    parser.add_argument("--kernel", choices=("auto", "native", "torch"),
+                        help="colmask mvs --kernel (default its own: auto)")
     parser.add_argument(
         "--wide-range",
         nargs=2,
@@ -121,6 +123,7 @@ def main() -> int:
             suffix += f"-margin{args.mask_margin}" if args.mask_margin is not None else ""
             if args.normal_smoothing is not None:
                 suffix += f"-normals{args.normal_smoothing}"
+            suffix += f"-{args.kernel}" if args.kernel else ""
             ws = args.out / tag / f"{preset}-{cond}{suffix}"
             done = ws / "row.json"
             if args.reuse and done.is_file():
@@ -160,6 +163,7 @@ def run_mvs(args, seq: Path, ws: Path, preset: str, label: str, masks: list[str]
         *(["--threads", args.threads] if args.threads else []),
         *(["--jobs", args.jobs] if args.jobs else []),
         *(["--compile"] if args.compile else []),
+        *(["--kernel", args.kernel] if args.kernel else []),
         *(["--seed", str(args.seed)] if args.seed else []),
         *(["--normal-smoothing", args.normal_smoothing] if args.normal_smoothing is not None
           else []),
@@ -180,6 +184,7 @@ def run_mvs(args, seq: Path, ws: Path, preset: str, label: str, masks: list[str]
         "seed": args.seed,
         "mask_margin": mvs.get("mask_margin"),
         "normal_smoothing": mvs.get("options", {}).get("normal_smoothing", 0),
+        "kernel": mvs.get("kernel", "torch"),
         "mvs_wall_s": round(mvs_s, 1),
         "mvs_cpu_s": round(cpu_s, 1),
         "mvs_s_per_image": round(mvs_s / mvs["images"], 2),

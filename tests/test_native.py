@@ -6,6 +6,7 @@ import dataclasses
 import json
 import os
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -29,6 +30,15 @@ from colmask.errors import ColmaskError
 
 needs_cc = pytest.mark.skipif(shutil.which(os.environ.get("CC", "cc")) is None,
                               reason="needs a C compiler")
+
+
+def _avx2_fma() -> bool:
+    """This CPU has AVX2 and FMA (Linux; elsewhere: unknown, taken as no)."""
+    try:
+        flags = set(Path("/proc/cpuinfo").read_text().split())
+    except OSError:
+        return False
+    return {"avx2", "fma"} <= flags
 
 
 @pytest.fixture(scope="module")
@@ -161,6 +171,7 @@ def test_native_and_torch_estimates_are_equally_accurate(plane):
 @needs_cc
 def test_library_is_built_once_into_the_cache(fresh_library):
     lib = native.build()
+    assert native.vectorised() == _avx2_fma()  # -march=native took the CPU's AVX2
     assert lib.parent == fresh_library and lib.is_file()
     built = lib.stat().st_mtime_ns
     assert native.build() == lib and lib.stat().st_mtime_ns == built  # not rebuilt
@@ -175,6 +186,26 @@ def test_no_compiler_falls_back_to_torch_with_a_warning(fresh_library, monkeypat
     with pytest.raises(native.NativeUnavailable, match="/nonexistent/cc"):
         resolve_kernel("native", torch.device("cpu"))
     assert resolve_kernel("torch", torch.device("cpu")) == "torch"
+
+
+@needs_cc
+def test_a_compiler_without_march_native_gets_the_portable_build(plane, fresh_library,
+                                                                 monkeypatch, tmp_path):
+    picky = tmp_path / "picky-cc"
+    picky.write_text('#!/bin/sh\nfor a in "$@"; do [ "$a" = -march=native ] && exit 1; done\n'
+                     f'exec {shutil.which(os.environ.get("CC", "cc"))} "$@"\n')
+    picky.chmod(0o755)
+    monkeypatch.setenv("CC", str(picky))
+    native.load()
+    assert len(list(fresh_library.glob("*.so"))) == 1
+    assert not native.vectorised()
+    # no faster than PyTorch without the AVX2 path: auto takes PyTorch, native is kept
+    assert resolve_kernel("auto", torch.device("cpu")) == "torch"
+    assert resolve_kernel("native", torch.device("cpu")) == "native"
+    # the portable loops compute the same cost
+    cost_n, cost_t, textured = _both_costs(plane, affine=True, geometric=False, sources=1)
+    both = torch.isfinite(cost_n) & torch.isfinite(cost_t) & textured[:, None]
+    assert float(((cost_n - cost_t)[both].abs() < 2e-3).float().mean()) > 0.999
 
 
 def test_a_failing_build_is_reported(fresh_library, monkeypatch):

@@ -1,14 +1,14 @@
-"""The matching cost as a native CPU loop (``ncc.c``), built on first use and called through ctypes.
+"""PatchMatch's matching cost as native CPU loops (``ncc.c``), built on first use, called by ctypes.
 
 PatchMatch's cost in PyTorch writes every window sample's coordinates and grey
 level to memory and reads them back several times; ``ncc.c`` keeps them in
-registers and is several times faster on the CPU (docs/dense.md, "The native
-kernel"). It computes the same cost as ``patchmatch.affine_grid`` (or the exact
-warp), ``_sample`` and ``ncc_cost``, which stay the reference and the CUDA path.
+registers, which makes `paper` 2-3 times faster on the CPU (docs/dense.md,
+"The native kernel"). It computes what ``PatchMatch._view_costs_torch``, the
+geometric term and ``_aggregate`` compute; those stay the reference and the CUDA path.
 
 The library is compiled with the system C compiler (``$CC``, else ``cc``) into
-``$COLMASK_CACHE`` (default ``~/.cache/colmask``), once per source text, compiler
-and flags, written to a temporary file and renamed into place, so job processes
+``$COLMASK_CACHE`` (default ``~/.cache/colmask``), once per source text, compiler,
+flags and CPU, written to a temporary file and renamed into place, so job processes
 that build it at once never load half a file. No Python or torch headers are needed.
 """
 
@@ -32,7 +32,10 @@ import torch
 from colmask.errors import ColmaskError
 
 SOURCE = Path(__file__).with_name("ncc.c")
-FLAGS = ("-O3", "-march=native", "-shared", "-fPIC", "-fno-math-errno")
+FLAGS = ("-O3", "-shared", "-fPIC", "-fno-math-errno")
+# this CPU's instruction set (AVX2 gathers on x86-64) first; the portable build where a
+# compiler does not take -march=native
+ARCH_FLAGS = (("-march=native",), ())
 MIN_CHUNK = 4096  # pixels per thread below which splitting a call costs more than it gains
 
 
@@ -56,16 +59,43 @@ def _compiler() -> list[str]:
     return cc
 
 
+def _cpu() -> bytes:
+    """What -march=native depends on: a library built for one CPU may not run on another
+    that shares the cache (a home folder on a network drive)."""
+    try:
+        with open("/proc/cpuinfo", "rb") as f:
+            for line in f:
+                if line.startswith((b"flags", b"Features", b"model name")):
+                    return line
+    except OSError:
+        pass
+    return (platform.processor() or platform.machine()).encode()
+
+
 def build() -> Path:
-    """The compiled library's path, building it if this source, compiler and flags have none."""
+    """The compiled library's path, building it if this source, compiler, flags and CPU have
+    none; with ``-march=native`` where the compiler takes it."""
     cc = _compiler()
     text = SOURCE.read_bytes()
-    key = hashlib.sha256(
-        b"\0".join([text, " ".join(cc + list(FLAGS)).encode(), platform.machine().encode()])
-    ).hexdigest()[:16]
-    lib = cache_dir() / f"colmask_ncc-{key}.so"
-    if lib.is_file():
-        return lib
+    errors = []
+    for arch in ARCH_FLAGS:
+        flags = [*FLAGS, *arch]
+        key = hashlib.sha256(b"\0".join(
+            [text, " ".join(cc + flags).encode(), platform.machine().encode(), _cpu()]
+        )).hexdigest()[:16]
+        lib = cache_dir() / f"colmask_ncc-{key}.so"
+        if lib.is_file():
+            return lib
+        try:
+            _compile(cc, flags, lib)
+            return lib
+        except NativeUnavailable as exc:
+            errors.append(str(exc))
+    raise NativeUnavailable(errors[-1])
+
+
+def _compile(cc: list[str], flags: list[str], lib: Path) -> None:
+    """``ncc.c`` compiled to a temporary file beside ``lib``, then renamed onto it."""
     try:
         lib.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{lib.name}.", suffix=".so", dir=lib.parent)
@@ -74,7 +104,7 @@ def build() -> Path:
                                 f"{exc.strerror or exc} (set COLMASK_CACHE)") from exc
     os.close(fd)
     try:
-        proc = subprocess.run([*cc, *FLAGS, "-o", tmp, str(SOURCE), "-lm"],
+        proc = subprocess.run([*cc, *flags, "-o", tmp, str(SOURCE), "-lm"],
                               capture_output=True, text=True, timeout=120)
         if proc.returncode != 0:
             raise NativeUnavailable(f"{' '.join(cc)} could not build {SOURCE.name}:\n"
@@ -84,7 +114,6 @@ def build() -> Path:
         raise NativeUnavailable(f"{' '.join(cc)} could not build {SOURCE.name}: {exc}") from exc
     finally:
         Path(tmp).unlink(missing_ok=True)
-    return lib
 
 
 @cache
@@ -105,6 +134,7 @@ def _load() -> ctypes.CDLL | NativeUnavailable:
                                  p, p, i64, p, p, i64, p, p, p, f32, ctypes.c_int32, f32, f32,
                                  f32, p, p, p]
     lib.colmask_cost.restype = ctypes.c_int
+    lib.colmask_vectorised.argtypes, lib.colmask_vectorised.restype = [], ctypes.c_int
     return lib
 
 
@@ -127,6 +157,12 @@ def available() -> bool:
 def load() -> None:
     """Build and load the kernel now; NativeUnavailable says why it cannot."""
     _library()
+
+
+def vectorised() -> bool:
+    """Whether the loaded kernel has its AVX2 path: the plain C loops are no faster than
+    PyTorch (32.7 against 32.6 s for a 640x360 ``paper`` image here)."""
+    return bool(_library().colmask_vectorised())
 
 
 def _c(t: torch.Tensor, dtype=torch.float32) -> torch.Tensor:

@@ -348,6 +348,16 @@ static void gather_block(Block *blk, int64_t n0, int64_t N, const int64_t *restr
         }
 }
 
+/* 1 where the AVX2 path is compiled in (x86-64 with AVX2 and FMA under -march=native): only
+ * then is this faster than PyTorch (docs/dense.md), and ``auto`` takes it. */
+int colmask_vectorised(void) {
+#if defined(__AVX2__) && defined(__FMA__)
+    return 1;
+#else
+    return 0;
+#endif
+}
+
 /* Returns 0, or -1 when the block buffers cannot be allocated. */
 int colmask_cost(const SourceView *restrict views, int64_t V, const float *restrict K_r,
                  float gw, float gmax, const int64_t *restrict idx, int64_t row, int64_t HW,

@@ -340,8 +340,9 @@ NATIVE_BATCH = 1 << 16  # pixels per native call: ~25 MB of hypotheses and scrat
 
 
 def resolve_kernel(kernel: str, device: torch.device) -> str:
-    """"native" or "torch" for ``PatchMatchOptions.kernel`` on ``device``; "auto" falls back to
-    "torch" with a warning where the native kernel does not build, "native" raises."""
+    """"native" or "torch" for ``PatchMatchOptions.kernel`` on ``device``. "auto": native on the
+    CPU where it builds with its AVX2 path (without it, the plain C loops are no faster than
+    PyTorch); a failed build falls back to "torch" with a warning. "native" raises instead."""
     if kernel not in KERNELS:
         raise ValueError(f"unknown PatchMatch kernel {kernel!r}; valid: {', '.join(KERNELS)}")
     if kernel == "torch" or (kernel == "auto" and device.type != "cpu"):
@@ -354,10 +355,10 @@ def resolve_kernel(kernel: str, device: torch.device) -> str:
         try:
             native.load()
         except native.NativeUnavailable as exc:
-            warnings.warn(f"{exc}; PatchMatch's cost runs in PyTorch, several times slower",
+            warnings.warn(f"{exc}; PatchMatch's cost runs in PyTorch, 2-3 times slower",
                           stacklevel=3)
         return "torch"
-    return "native"
+    return "native" if kernel == "native" or native.vectorised() else "torch"
 
 
 def _compiled(fn):
