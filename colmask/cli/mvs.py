@@ -55,9 +55,9 @@ def add_parser(subparsers) -> None:
     )
     parser.add_argument(
         "--kernel", choices=KERNELS,
-        help="the matching cost's implementation: 'native' is a C loop built on first use with "
-        "the system C compiler (CPU only, about twice as fast), 'torch' the PyTorch code (CPU "
-        "and CUDA); 'auto' takes native on the CPU where it builds (default: auto; "
+        help="the matching cost's implementation: 'native' is C loops built on first use with "
+        "the system C compiler (CPU only; with AVX2 2-3 times faster), 'torch' the PyTorch code "
+        "(CPU and CUDA); 'auto' takes native on a CPU where it builds with AVX2 (default: auto; "
         "docs/dense.md, 'The native kernel')",
     )
     parser.add_argument(
