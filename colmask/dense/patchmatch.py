@@ -51,7 +51,7 @@ class PatchMatchOptions:
     affine_window: bool = True  # first-order warp per window; False: exact (docs/dense.md)
     compile: bool = False  # torch.compile the NCC and the affine grid (needs a C++ compiler)
     # the matching cost's implementation: "native" = ncc.c on the CPU (built on first use),
-    # "torch" = PyTorch (the CUDA path), "auto" = native on the CPU where it builds
+    # "torch" = PyTorch (the CUDA path), "auto" = native on a CPU where it builds with AVX2
     kernel: str = "auto"
     anchor_radius: int = 5  # px, weak-pixel anchor window radius (Table A1: 5)
     anchor_step: int = 5  # px, anchor window increment (Table A1: 5) -> 3 x 3 samples
@@ -678,10 +678,7 @@ class PatchMatch:
             costs, valids = [], []
             for v, (c, ok, flat) in enumerate(self._view_costs_torch(st, idx, depth, mK, anchors)):
                 if self.geometric and self.src_depth[v] is not None:
-                    wdt = self.srcs[v].shape[1]
-                    c = c + self.o.geometric_weight * self._reprojection_error(
-                        st, v, idx, flat % wdt, flat // wdt, flat, ok
-                    )
+                    c = c + self.o.geometric_weight * self._reprojection_error(st, v, idx, flat, ok)
                 costs.append(c)
                 valids.append(ok)
             agg = self._aggregate(torch.stack(costs, -1), torch.stack(valids, -1), it, depth, st)
@@ -789,10 +786,12 @@ class PatchMatch:
         grid = torch.stack([gx.mul_(inv_z), gy.mul_(inv_z)], -1)  # [S x K x N x 2]
         return _sample(gray, grid.reshape(1, len(dx), k * n, 2)).reshape(len(dx), k, n)
 
-    def _reprojection_error(self, st, v, idx, sx, sy, flat, ok) -> torch.Tensor:
+    def _reprojection_error(self, st, v, idx, flat, ok) -> torch.Tensor:
         """Forward-backward reprojection error [K x N] (px, capped) through source ``v``'s
-        depth map, for the source pixels ``sx``, ``sy`` [K x N] of the pixels ``idx`` [N]."""
+        depth map, for the source pixels ``flat`` [K x N] of the pixels ``idx`` [N] (+cap
+        where ``ok`` is False)."""
         src = self.srcs[v]
+        sx, sy = flat % src.shape[1], flat // src.shape[1]
         d_s = self.src_depth[v].reshape(-1)[flat]  # [K x N]
         R, t = self.rel[v]
         K_s_inv = torch.as_tensor(np.linalg.inv(src.K), dtype=torch.float32, device=self.device)
