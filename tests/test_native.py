@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import shutil
 from pathlib import Path
@@ -166,6 +167,33 @@ def test_native_and_torch_estimates_are_equally_accurate(plane):
     # not the same maps: costs that differ in float rounding break near-ties differently,
     # and propagation carries that on, as another seed would
     assert abs(valid["native"] - valid["torch"]) < 0.05
+
+
+@needs_cc
+def test_native_propagation_candidates_are_the_torch_ones(plane):
+    """ACMM's candidates: the same neighbour per region (ties to the first, +inf outside the
+    image and where a cost is +inf), met along the pixel's ray; the pixel's own plane where
+    the chosen neighbour has no finite cost."""
+    pm_n, st, idx, _, _ = _hypotheses(plane, "native", affine=True)
+    pm_t = PatchMatch(dataclasses.replace(PRESETS["paper"], kernel="torch"), "cpu")
+    gen = torch.Generator().manual_seed(7)
+    every = torch.arange(st.H * st.W)
+    depth, normal = pm_n._random_hypotheses(st, every, 1)
+    st.depth, st.normal = depth[:, 0], normal[:, 0]
+    cost = torch.rand(st.H * st.W, generator=gen).round(decimals=1)  # ties between neighbours
+    cost[torch.rand(st.H * st.W, generator=gen) < 0.3] = math.inf
+    st.cost = torch.where(st.valid, cost, torch.full_like(cost, math.inf))
+    z_n, n_n = pm_n._propagation_candidates(st, idx)
+    z_t, n_t = pm_t._propagation_candidates(st, idx)
+    assert z_n.shape == z_t.shape == (len(idx), 8) and n_n.shape == n_t.shape
+    assert torch.equal(n_n, n_t)  # the same neighbour (or the pixel itself) everywhere
+    own = (n_t == st.normal[idx, None]).all(-1)
+    assert 0.01 < float(own.float().mean()) < 0.5  # both branches are exercised
+    # float rounding, amplified only where a plane meets the ray at a grazing angle: depths
+    # far outside the range, which no view accepts
+    plausible = (z_t > st.lo / 2) & (z_t < st.hi * 2)
+    assert torch.allclose(z_n[plausible], z_t[plausible], rtol=1e-5, atol=0)
+    assert float(((z_n - z_t).abs() > 1e-5 * z_t.abs()).float().mean()) < 1e-3
 
 
 @needs_cc

@@ -130,11 +130,13 @@ def _load() -> ctypes.CDLL | NativeUnavailable:
     except OSError as exc:
         return NativeUnavailable(f"cannot load {path}: {exc}")
     p, i64, f32 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_float
-    lib.colmask_cost.argtypes = [p, i64, p, f32, f32, p, i64, i64, p, p, i64, i64, p, i64, p,
-                                 p, p, i64, p, p, i64, p, p, p, f32, ctypes.c_int32, f32, f32,
-                                 f32, p, p, p]
+    lib.colmask_cost.argtypes = [p, i64, p, p, p, f32, f32, p, i64, i64, p, p, i64, i64, p,
+                                 i64, p, p, p, i64, p, p, i64, p, p, p, f32, ctypes.c_int32,
+                                 f32, f32, f32, p, p, p]
     lib.colmask_cost.restype = ctypes.c_int
     lib.colmask_vectorised.argtypes, lib.colmask_vectorised.restype = [], ctypes.c_int
+    lib.colmask_propagate.argtypes = [p, p, p, p, i64, i64, p, i64, p, p, i64, p, p]
+    lib.colmask_propagate.restype = None
     return lib
 
 
@@ -171,20 +173,24 @@ def _c(t: torch.Tensor, dtype=torch.float32) -> torch.Tensor:
     return t.detach().to(dtype).contiguous()
 
 
-def fixed_image(gray: torch.Tensor) -> np.ndarray:
-    """[H x (W + 1)] uint16: grey levels 0-255 times 256, the last column repeated, as
-    ``ncc.c`` samples a source (one 32-bit load fetches a pixel and its right neighbour).
-    Exact for colmask's images: integer grey levels and their INTER_AREA means over 2 x 2
-    or 4 x 4 pixels are multiples of 1/16; other values are rounded to 1/256."""
+def quad_image(gray: torch.Tensor) -> np.ndarray:
+    """[H x W] uint64: each pixel's 2 x 2 neighbourhood (the pixel, its right, lower and
+    lower-right neighbours, border pixels repeated) as grey levels 0-255 times 256 in four
+    uint16, low to high, as ``ncc.c`` samples a source (one 64-bit load per bilinear
+    sample). Exact for colmask's images: integer grey levels and their INTER_AREA means over
+    2 x 2 or 4 x 4 pixels are multiples of 1/16; other values are rounded to 1/256."""
     g = np.asarray(gray.detach().cpu(), dtype=np.float32)
-    g = np.concatenate([g, g[:, -1:]], 1)
-    return np.ascontiguousarray(np.clip(np.rint(g * 256), 0, 65535).astype(np.uint16))
+    g = np.clip(np.rint(g * 256), 0, 65535).astype(np.uint64)
+    right = np.concatenate([g[:, 1:], g[:, -1:]], 1)
+    below = np.concatenate([g[1:], g[-1:]], 0)
+    corner = np.concatenate([right[1:], right[-1:]], 0)
+    return np.ascontiguousarray(g | right << 16 | below << 32 | corner << 48)
 
 
 class SourceView(ctypes.Structure):
     """ncc.c's SourceView: one source image as ``cost`` reads it."""
 
-    _fields_ = [("grey", ctypes.c_void_p), ("valid", ctypes.c_void_p),
+    _fields_ = [("quad", ctypes.c_void_p), ("valid", ctypes.c_void_p),
                 ("depth", ctypes.c_void_p), ("h", ctypes.c_int64), ("w", ctypes.c_int64),
                 ("A", ctypes.c_float * 9), ("b", ctypes.c_float * 3),
                 ("K_inv", ctypes.c_float * 9), ("R", ctypes.c_float * 9),
@@ -202,10 +208,10 @@ class SourceViews:
         self.keep: list = []
         self.array = (SourceView * len(views))()
         for out, v in zip(self.array, views, strict=True):
-            grey, valid = fixed_image(v["gray"]), _c(v["valid"], torch.uint8)
+            quad, valid = quad_image(v["gray"]), _c(v["valid"], torch.uint8)
             depth = None if v["depth"] is None else _c(v["depth"])
-            self.keep += [t for t in (grey, valid, depth) if t is not None]
-            out.grey, out.valid = grey.ctypes.data, valid.data_ptr()
+            self.keep += [t for t in (quad, valid, depth) if t is not None]
+            out.quad, out.valid = quad.ctypes.data, valid.data_ptr()
             out.depth = None if depth is None else depth.data_ptr()
             out.h, out.w = valid.shape
             for name in ("A", "b", "K_inv", "R", "t"):
@@ -216,35 +222,41 @@ class SourceViews:
         return len(self.array)
 
 
-def cost(views: SourceViews, K_r, idx, row: int, depth, mk, window, stats, anchors=None, *,
-         centre_weight: float, exact: bool, good: float, depth_range: tuple[float, float],
-         geometric_weight: float, geometric_max_px: float) -> torch.Tensor:
-    """Aggregated cost [K x N] of the hypotheses ``depth`` [K x N], ``mk`` [K x N x 3] at the
-    reference pixels ``idx`` [N] (flat, ``row`` pixels a row) over ``views``, +inf where no
-    view counts (Eq. 17) or the depth is out of range: what ``PatchMatch._view_costs_torch``
-    and ``_aggregate`` compute. ``stats``: the centre window's (w, wr [S x HW], var [HW]) of
-    ``PatchMatch._window_stats``; ``anchors``: None, or (flat anchor pixels [A x N], -1 =
-    none; the anchor window [Sa x 2]; its stats likewise). The rest as ``ncc.c`` takes them
-    (its header comment). Calls on more than ``MIN_CHUNK`` pixels per thread are split over
+def cost(views: SourceViews, K_r, K_inv, rays, idx, row: int, depth, normal, window, stats,
+         anchors=None, *, centre_weight: float, exact: bool, good: float,
+         depth_range: tuple[float, float], geometric_weight: float,
+         geometric_max_px: float) -> torch.Tensor:
+    """Aggregated cost [N x K] of the hypotheses ``depth`` [N x K], ``normal`` [N x K x 3]
+    at the reference pixels ``idx`` [N] (flat, ``row`` pixels a row; ``rays`` [HW x 3] every
+    pixel's K_r^-1 p) over ``views``, +inf where no view counts (Eq. 17), the depth is out of range
+    or the plane is seen from behind: what ``PatchMatch._evaluate_batch`` computes.
+    ``stats``: the centre window's (w, wr [S x HW], var [HW]) of ``PatchMatch._window_stats``;
+    ``anchors``: None, or (flat anchor pixels [N x A], -1 = none; the anchor window
+    [Sa x 2]; its stats likewise). The rest as ``ncc.c`` takes them (its header comment).
+    Calls on more than ``MIN_CHUNK`` pixels per thread are split over
     ``torch.get_num_threads()`` threads (ctypes releases the GIL)."""
     lib = _library()
-    k, n = depth.shape
+    n, k = depth.shape
     w, wr, var = (_c(t) for t in stats)
-    if mk.shape != (k, n, 3) or idx.shape != (n,) or w.shape[0] != len(window):
+    if normal.shape != (n, k, 3) or idx.shape != (n,) or w.shape[0] != len(window) or \
+            rays.shape != (w.shape[1], 3):
         raise ValueError("native.cost: inconsistent shapes")
-    window, K_r, idx = _c(window), _c(torch.as_tensor(K_r)), _c(idx, torch.int64)
+    window, idx = _c(window), _c(idx, torch.int64)
+    K_r, K_inv, rays = _c(torch.as_tensor(K_r)), _c(torch.as_tensor(K_inv)), _c(rays)
     # ncc.c indexes with these unchecked: a bad index would read outside the arrays
     if n and not (int(idx.min()) >= 0 and int(idx.max()) < w.shape[1]):
         raise ValueError("native.cost: a reference pixel outside the image")
-    depth, mk = _c(depth), _c(mk)
+    depth, normal = _c(depth), _c(normal)
     na, a_idx, a_win, a_stats = 0, None, None, (None, None, None)
     if anchors is not None:
         a_idx, a_win, a_stats = anchors
-        na, a_idx, a_win = a_idx.shape[0], _c(a_idx, torch.int64), _c(a_win)
+        na, a_idx, a_win = a_idx.shape[1], _c(a_idx, torch.int64), _c(a_win)
+        if a_idx.shape[0] != n:
+            raise ValueError("native.cost: inconsistent shapes")
         if a_idx.numel() and not (int(a_idx.min()) >= -1 and int(a_idx.max()) < w.shape[1]):
             raise ValueError("native.cost: an anchor outside the image")
         a_stats = tuple(_c(t) for t in a_stats)
-    out = torch.empty(k, n)
+    out = torch.empty(n, k)
     threads = max(1, min(torch.get_num_threads(), n // MIN_CHUNK))
     bounds = [n * i // threads for i in range(threads + 1)]
     lo, hi = depth_range
@@ -252,24 +264,21 @@ def cost(views: SourceViews, K_r, idx, row: int, depth, mk, window, stats, ancho
     def ptr(t):
         return None if t is None else t.data_ptr()
 
-    def part(i: int) -> None:
+    def part(i: int) -> None:  # rows a to b: contiguous slices of every [N x ...] input
         a, b = bounds[i], bounds[i + 1]
-        cut = [_c(idx[a:b], torch.int64), _c(depth[:, a:b]), _c(mk[:, a:b])]
-        anchors_cut = None if a_idx is None else _c(a_idx[:, a:b], torch.int64)
         scratch = torch.empty(len(views), k, b - a)
-        scratch_ok = torch.empty(len(views), k, b - a, dtype=torch.uint8)
-        res = out if threads == 1 else torch.empty(k, b - a)
+        scratch_ok = torch.empty(len(views) + 1, k, b - a, dtype=torch.uint8)
         status = lib.colmask_cost(
-            ctypes.addressof(views.array), len(views), K_r.data_ptr(), geometric_weight,
-            geometric_max_px, ptr(cut[0]), row, w.shape[1], ptr(cut[1]), ptr(cut[2]), k,
-            b - a, window.data_ptr(), len(window), ptr(w), ptr(wr), ptr(var), na,
-            ptr(anchors_cut), ptr(a_win), 0 if a_win is None else len(a_win),
-            *(ptr(t) for t in a_stats), centre_weight, int(exact), good, lo, hi,
-            scratch.data_ptr(), scratch_ok.data_ptr(), res.data_ptr())
+            ctypes.addressof(views.array), len(views), K_r.data_ptr(), K_inv.data_ptr(),
+            rays.data_ptr(), geometric_weight, geometric_max_px, ptr(idx[a:b]), row,
+            w.shape[1], ptr(depth[a:b]), ptr(normal[a:b]), k, b - a, window.data_ptr(),
+            len(window), ptr(w), ptr(wr), ptr(var), na,
+            None if a_idx is None else ptr(a_idx[a:b]), ptr(a_win),
+            0 if a_win is None else len(a_win), *(ptr(t) for t in a_stats), centre_weight,
+            int(exact), good, lo, hi, scratch.data_ptr(), scratch_ok.data_ptr(),
+            ptr(out[a:b]))
         if status != 0:
             raise MemoryError("the native kernel could not allocate its block buffers")
-        if threads > 1:
-            out[:, a:b] = res
 
     if threads == 1:
         part(0)
@@ -277,3 +286,36 @@ def cost(views: SourceViews, K_r, idx, row: int, depth, mk, window, stats, ancho
         with ThreadPoolExecutor(threads) as pool:
             list(pool.map(part, range(threads)))
     return out
+
+class Regions:
+    """ACMM's candidate regions (lists of (dx, dy) offsets) as ``propagate`` takes them."""
+
+    def __init__(self, regions: list[torch.Tensor]) -> None:
+        self.offsets = torch.cat([r.reshape(-1, 2) for r in regions]).to(torch.int32).contiguous()
+        sizes = torch.tensor([0] + [len(r) for r in regions])
+        self.start = sizes.cumsum(0).to(torch.int64).contiguous()
+
+    def __len__(self) -> int:
+        return len(self.start) - 1
+
+
+def propagate(regions: Regions, cost, depth, normal, rays, shape: tuple[int, int], idx):
+    """``PatchMatch._propagate``'s candidates at the pixels ``idx`` [N] (flat in an image of
+    ``shape``): per region its lowest-cost neighbour's plane met along the pixel's ray,
+    depth [N x R] and normal [N x R x 3]. ``cost``, ``depth`` [HW], ``normal``, ``rays``
+    [HW x 3]: the current hypotheses."""
+    lib = _library()
+    h, w = shape
+    cost, depth, normal, rays = _c(cost), _c(depth), _c(normal), _c(rays)
+    idx = _c(idx, torch.int64)
+    if cost.shape != (h * w,) or depth.shape != (h * w,) or normal.shape != (h * w, 3) or \
+            rays.shape != (h * w, 3):
+        raise ValueError("native.propagate: inconsistent shapes")
+    if len(idx) and not (int(idx.min()) >= 0 and int(idx.max()) < h * w):
+        raise ValueError("native.propagate: a pixel outside the image")
+    z = torch.empty(len(idx), len(regions))
+    n = torch.empty(len(idx), len(regions), 3)
+    lib.colmask_propagate(cost.data_ptr(), depth.data_ptr(), normal.data_ptr(), rays.data_ptr(),
+                          h, w, idx.data_ptr(), len(idx), regions.offsets.data_ptr(),
+                          regions.start.data_ptr(), len(regions), z.data_ptr(), n.data_ptr())
+    return z, n

@@ -1,7 +1,7 @@
 /* The matching cost of colmask's PatchMatch (patchmatch.py), as CPU loops.
  *
  * colmask_cost computes what PatchMatch._evaluate_batch computes in PyTorch: per
- * hypothesis k, pixel n and source view, the plane-induced homography, the source window
+ * hypothesis k, pixel n and source view, the plane (n / d times K_r^-1), its homography, the source window
  * seen through it and sampled bilinearly (grid_sample with align_corners and border
  * padding), its bilateral-weighted NCC cost against the reference window (ncc_cost), the
  * deformable support's anchor windows (Eq. 19), whether the view counts (Eq. 17), the
@@ -13,21 +13,23 @@
  * Built by colmask/dense/native.py with the system C compiler on first use; no Python or
  * torch headers. All arrays C-contiguous; float32 unless said:
  *   views [V]           SourceView below, one per source (native.py's ctypes mirror)
- *   K_r [3 x 3]         reference intrinsics (the geometric term's reprojection)
+ *   K_r, K_inv [3 x 3]  reference intrinsics and their inverse; rays [HW x 3] K_r^-1 p
  *   idx [N] int64       reference pixels, flat in an image of row pixels and HW in all
- *   depth [K x N];  mk [K x N x 3] the plane's n / d times K_r^-1, so H = A - b mk^T
+ *   depth [N x K], normal [N x K x 3]: the hypotheses (camera frame)
  *   off [S x 2], wt_all, wr_all [S x HW], var_all [HW]: the centre window's samples
  *                       (dx, dy), and for every reference pixel the weights (summing to 1
  *                       over S), the weights times the centred reference samples and their
  *                       weighted variance (PatchMatch._window_stats)
- *   na anchors (0: none): anchors [na x N] int64 flat anchor pixels (-1: none), aoff
+ *   na anchors (0: none): anchors [N x na] int64 flat anchor pixels (-1: none), aoff
  *                       [Sa x 2] and awt_all, awr_all [Sa x HW], avar_all [HW] the anchor
  *                       window's likewise; lam: Eq. 19's centre weight
  *   exact = 0: each window warped to first order about its centre (affine_window);
  *   exact = 1: the perspective division at every sample
  *   good, lo, hi        view selection's good-cost threshold; the depth range
- *   scratch [V x K x N] float and [V x K x N] uint8: per-view costs and Eq. 17 validity
- * Output: out [K x N], the aggregated cost, +inf where no view counts or out of range.
+ *   scratch [V x K x N] float and [(V + 1) x K x N] uint8: per-view costs and Eq. 17
+ *                       validity, then whether the plane faces the camera
+ * Output: out [N x K], the aggregated cost, +inf where no view counts, the depth is out of
+ * range or the plane is seen from behind.
  */
 #include <math.h>
 #include <stdint.h>
@@ -52,14 +54,17 @@ static inline float clampf(float v, float lo, float hi) {
 #define ALIGNED __attribute__((aligned(32)))
 
 typedef struct {
-    const uint16_t *grey; /* [h x (w + 1)] grey levels x 256 (native.py: exact, see there) */
+    const uint64_t *quad; /* [h x w] 2 x 2 neighbourhoods (SourceView.quad) */
     int32_t w, h;
     float sx, sy; /* grid_sample coordinates -> pixels: (u + 1) * sx */
 } Image;
 
 /* One source view; native.SourceView mirrors it. */
 typedef struct {
-    const uint16_t *grey;  /* [h x (w + 1)] grey levels x 256, the last column repeated */
+    /* [h x w] per pixel its 2 x 2 neighbourhood as grey levels x 256 in uint16: the pixel,
+     * its right, lower and lower-right neighbours (border pixels repeated; native.py's
+     * quad_image: exact, see there), so that one 64-bit load serves a bilinear sample */
+    const uint64_t *quad;
     const uint8_t *valid;  /* [h x w] 1 = mask-valid */
     const float *depth;    /* [h x w] its depth map for the geometric term; NULL: none */
     int64_t h, w;
@@ -75,36 +80,43 @@ typedef struct {
     ALIGNED float b0[BLOCK], b1[BLOCK], b2[BLOCK];
 } Warp;
 
-INLINE void set_warp(Warp *wp, int i, const float *q, const float *a, const float *b,
-                            const Image *im, int exact) {
+/* The block's windows ``wp`` centred where the homographies map to q0, q1, q2 [m], with
+ * their first two columns from ``h`` (exact terms): copied where ``exact``, else each
+ * window's first-order warp about its centre, in pixels. One loop over the block: it
+ * vectorises. */
+INLINE void set_warps(Warp *restrict wp, const float *restrict q0, const float *restrict q1,
+                      const float *restrict q2, const Warp *restrict h, int m,
+                      const Image *im, int exact) {
     if (exact) {
-        wp->q0[i] = q[0], wp->q1[i] = q[1], wp->q2[i] = q[2];
-        wp->a0[i] = a[0], wp->a1[i] = a[1], wp->a2[i] = a[2];
-        wp->b0[i] = b[0], wp->b1[i] = b[1], wp->b2[i] = b[2];
+        for (int i = 0; i < m; ++i) {
+            wp->q0[i] = q0[i], wp->q1[i] = q1[i], wp->q2[i] = q2[i];
+            wp->a0[i] = h->a0[i], wp->a1[i] = h->a1[i], wp->a2[i] = h->a2[i];
+            wp->b0[i] = h->b0[i], wp->b1[i] = h->b1[i], wp->b2[i] = h->b2[i];
+        }
         return;
     }
-    float inv_z = 1.0f / maxf(q[2], 1e-8f);
-    float gx = q[0] * inv_z, gy = q[1] * inv_z;
-    wp->q0[i] = (gx + 1.0f) * im->sx, wp->q1[i] = (gy + 1.0f) * im->sy;
-    wp->a0[i] = (a[0] - gx * a[2]) * inv_z * im->sx;
-    wp->a1[i] = (a[1] - gy * a[2]) * inv_z * im->sy;
-    wp->b0[i] = (b[0] - gx * b[2]) * inv_z * im->sx;
-    wp->b1[i] = (b[1] - gy * b[2]) * inv_z * im->sy;
+    const float sx = im->sx, sy = im->sy;
+    for (int i = 0; i < m; ++i) {
+        float inv_z = 1.0f / maxf(q2[i], 1e-8f);
+        float gx = q0[i] * inv_z, gy = q1[i] * inv_z;
+        wp->q0[i] = (gx + 1.0f) * sx, wp->q1[i] = (gy + 1.0f) * sy;
+        wp->a0[i] = (h->a0[i] - gx * h->a2[i]) * inv_z * sx;
+        wp->a1[i] = (h->a1[i] - gy * h->a2[i]) * inv_z * sy;
+        wp->b0[i] = (h->b0[i] - gx * h->b2[i]) * inv_z * sx;
+        wp->b1[i] = (h->b1[i] - gy * h->b2[i]) * inv_z * sy;
+    }
 }
 
-/* NCC cost [m] of the windows ``wp`` against the reference statistics (wt, wr: sample j's
- * row at j * stride; var_r [m]), as ncc_cost. */
 /* Bilinear sample at pixel coordinates (x, y), clamped to the border (grid_sample with
- * border padding). The grey levels are stored x 256 in uint16, the last column repeated,
- * so that one 32-bit load fetches a pixel and its right neighbour. */
+ * border padding), from the pixel's 2 x 2 neighbourhood. */
 INLINE float sample(const Image *im, float x, float y) {
     x = clampf(x, 0.0f, (float)(im->w - 1)), y = clampf(y, 0.0f, (float)(im->h - 1));
-    int32_t x0 = (int32_t)x, y0 = (int32_t)y, row = im->w + 1, o = y0 * row + x0;
-    int32_t below = (y0 < im->h - 1) * row;
+    int32_t x0 = (int32_t)x, y0 = (int32_t)y;
+    uint64_t q = im->quad[y0 * im->w + x0];
     float fx = x - (float)x0, fy = y - (float)y0;
-    const uint16_t *g = im->grey + o, *u = g + below;
-    float top = (float)g[0] + fx * ((float)g[1] - (float)g[0]);
-    float bottom = (float)u[0] + fx * ((float)u[1] - (float)u[0]);
+    float g0 = (float)(q & 0xFFFF), g1 = (float)((q >> 16) & 0xFFFF);
+    float u0 = (float)((q >> 32) & 0xFFFF), u1 = (float)(q >> 48);
+    float top = g0 + fx * (g1 - g0), bottom = u0 + fx * (u1 - u0);
     return (top + fy * (bottom - top)) * (1.0f / 256.0f);
 }
 
@@ -133,35 +145,48 @@ INLINE float exact_sample(const Image *im, const Warp *wp, int i, float dx, floa
         }                                                                                 \
     }
 
-/* NCC cost [m] of the windows ``wp`` against the reference statistics (wt, wr: sample j's
- * row at j * stride; var_r [m]), as ncc_cost. */
 #if defined(__AVX2__) && defined(__FMA__)
-/* affine_sample for 8 pixels i..i+7 at once: one 32-bit gather fetches a pixel and its
- * right neighbour (two uint16), so two gathers per sample instead of four. Lanes past the
- * block's last pixel compute on stale values, clamped into the image. */
-INLINE __m256 affine_sample8(const Image *im, const Warp *wp, int i, __m256 dx, __m256 dy) {
+/* The first-order warps of 8 pixels of a block, as affine_sample reads them. */
+typedef struct {
+    __m256 q0, a0, b0, q1, a1, b1;
+} Warp8;
+
+INLINE Warp8 warp8(const Warp *wp, int i) {
+    Warp8 w = {_mm256_load_ps(wp->q0 + i), _mm256_load_ps(wp->a0 + i),
+               _mm256_load_ps(wp->b0 + i), _mm256_load_ps(wp->q1 + i),
+               _mm256_load_ps(wp->a1 + i), _mm256_load_ps(wp->b1 + i)};
+    return w;
+}
+
+/* affine_sample for 8 pixels at once: 8 64-bit loads fetch their 2 x 2 neighbourhoods (the
+ * AVX2 gathers are slower on AMD Zen 3: docs/dense.md). Lanes past the block's last pixel
+ * compute on stale values, clamped into the image. */
+INLINE __m256 affine_sample8(const Image *im, const Warp8 *w, __m256 dx, __m256 dy) {
     const __m256 zero = _mm256_setzero_ps();
     const __m256i low16 = _mm256_set1_epi32(0xFFFF);
-    __m256 x = _mm256_fmadd_ps(dy, _mm256_load_ps(wp->b0 + i),
-                               _mm256_fmadd_ps(dx, _mm256_load_ps(wp->a0 + i),
-                                               _mm256_load_ps(wp->q0 + i)));
-    __m256 y = _mm256_fmadd_ps(dy, _mm256_load_ps(wp->b1 + i),
-                               _mm256_fmadd_ps(dx, _mm256_load_ps(wp->a1 + i),
-                                               _mm256_load_ps(wp->q1 + i)));
+    __m256 x = _mm256_fmadd_ps(dy, w->b0, _mm256_fmadd_ps(dx, w->a0, w->q0));
+    __m256 y = _mm256_fmadd_ps(dy, w->b1, _mm256_fmadd_ps(dx, w->a1, w->q1));
     /* max_ps returns its second operand for NaN, as maxf */
     x = _mm256_min_ps(_mm256_max_ps(x, zero), _mm256_set1_ps((float)(im->w - 1)));
     y = _mm256_min_ps(_mm256_max_ps(y, zero), _mm256_set1_ps((float)(im->h - 1)));
     __m256i x0 = _mm256_cvttps_epi32(x), y0 = _mm256_cvttps_epi32(y);
     __m256 fx = _mm256_sub_ps(x, _mm256_cvtepi32_ps(x0));
     __m256 fy = _mm256_sub_ps(y, _mm256_cvtepi32_ps(y0));
-    const __m256i row = _mm256_set1_epi32(im->w + 1);
-    __m256i o = _mm256_add_epi32(_mm256_mullo_epi32(y0, row), x0);
-    __m256i below = _mm256_and_si256(_mm256_cmpgt_epi32(_mm256_set1_epi32(im->h - 1), y0), row);
+    __m256i o = _mm256_add_epi32(_mm256_mullo_epi32(y0, _mm256_set1_epi32(im->w)), x0);
+    ALIGNED uint32_t at[8]; /* unsigned: no sign extension before the loads */
+    _mm256_store_si256((__m256i *)at, o);
+    const int64_t *quad = (const int64_t *)im->quad;
+    /* lanes 0, 1, 4, 5 and 2, 3, 6, 7: the shuffles below then restore the order */
+    __m256 lo = _mm256_castsi256_ps(
+        _mm256_set_epi64x(quad[at[5]], quad[at[4]], quad[at[1]], quad[at[0]]));
+    __m256 hi = _mm256_castsi256_ps(
+        _mm256_set_epi64x(quad[at[7]], quad[at[6]], quad[at[3]], quad[at[2]]));
+    /* the low 32 bits of each neighbourhood (the pixel and its right neighbour), the high */
+    __m256i top = _mm256_castps_si256(_mm256_shuffle_ps(lo, hi, 0x88));
+    __m256i bottom = _mm256_castps_si256(_mm256_shuffle_ps(lo, hi, 0xDD));
     __m256 rows[2];
     for (int r = 0; r < 2; ++r) {
-        __m256i at = r ? _mm256_add_epi32(o, below) : o;
-        /* 4 bytes at 2 * at: the pixel in the low half, its right neighbour in the high */
-        __m256i both = _mm256_i32gather_epi32((const int *)im->grey, at, 2);
+        __m256i both = r ? bottom : top;
         __m256 l = _mm256_cvtepi32_ps(_mm256_and_si256(both, low16));
         __m256 h = _mm256_cvtepi32_ps(_mm256_srli_epi32(both, 16));
         rows[r] = _mm256_fmadd_ps(fx, _mm256_sub_ps(h, l), l);
@@ -170,29 +195,30 @@ INLINE __m256 affine_sample8(const Image *im, const Warp *wp, int i, __m256 dx, 
     return _mm256_mul_ps(value, _mm256_set1_ps(1.0f / 256.0f));
 }
 
-/* WINDOW_SUMS(affine_sample), 8 pixels at a time. */
+/* WINDOW_SUMS(affine_sample), 8 pixels at a time, each 8 through the whole window with
+ * its warp and sums in registers. */
 INLINE void affine_sums8(const Image *im, const Warp *wp, int m, const float *restrict off,
                          int64_t S, const float *restrict wt, const float *restrict wr,
-                         int64_t stride, float *first, float *mean, float *cov, float *sq) {
-    const __m256 dx0 = _mm256_set1_ps(off[0]), dy0 = _mm256_set1_ps(off[1]);
-    for (int i = 0; i < m; i += 8)
-        _mm256_store_ps(first + i, affine_sample8(im, wp, i, dx0, dy0));
-    for (int64_t j = 1; j < S; ++j) {
-        const __m256 dx = _mm256_set1_ps(off[2 * j]), dy = _mm256_set1_ps(off[2 * j + 1]);
-        const float *wj = wt + j * stride, *rj = wr + j * stride;
-        for (int i = 0; i < m; i += 8) {
-            __m256 d = _mm256_sub_ps(affine_sample8(im, wp, i, dx, dy),
-                                     _mm256_load_ps(first + i));
-            __m256 w = _mm256_loadu_ps(wj + i), dw = _mm256_mul_ps(w, d);
-            _mm256_store_ps(mean + i, _mm256_add_ps(_mm256_load_ps(mean + i), dw));
-            _mm256_store_ps(cov + i, _mm256_fmadd_ps(_mm256_loadu_ps(rj + i), d,
-                                                     _mm256_load_ps(cov + i)));
-            _mm256_store_ps(sq + i, _mm256_fmadd_ps(dw, d, _mm256_load_ps(sq + i)));
+                         int64_t stride, float *mean, float *cov, float *sq) {
+    for (int i = 0; i < m; i += 8) {
+        const Warp8 w = warp8(wp, i);
+        const __m256 f = affine_sample8(im, &w, _mm256_set1_ps(off[0]), _mm256_set1_ps(off[1]));
+        __m256 sm = _mm256_setzero_ps(), sc = sm, ss = sm;
+        for (int64_t j = 1; j < S; ++j) {
+            __m256 d = _mm256_sub_ps(affine_sample8(im, &w, _mm256_set1_ps(off[2 * j]),
+                                                    _mm256_set1_ps(off[2 * j + 1])), f);
+            __m256 dw = _mm256_mul_ps(_mm256_loadu_ps(wt + j * stride + i), d);
+            sm = _mm256_add_ps(sm, dw);
+            sc = _mm256_fmadd_ps(_mm256_loadu_ps(wr + j * stride + i), d, sc);
+            ss = _mm256_fmadd_ps(dw, d, ss);
         }
+        _mm256_store_ps(mean + i, sm), _mm256_store_ps(cov + i, sc), _mm256_store_ps(sq + i, ss);
     }
 }
 #endif
 
+/* NCC cost [m] of the windows ``wp`` against the reference statistics (wt, wr: sample j's
+ * row at j * stride; var_r [m]), as ncc_cost. */
 INLINE void window_cost(const Image *im, const Warp *wp, int m, int exact,
                         const float *restrict off, int64_t S, const float *restrict wt,
                         const float *restrict wr, int64_t stride,
@@ -203,37 +229,41 @@ INLINE void window_cost(const Image *im, const Warp *wp, int m, int exact,
         WINDOW_SUMS(exact_sample)
     } else {
 #if defined(__AVX2__) && defined(__FMA__)
-        affine_sums8(im, wp, m, off, S, wt, wr, stride, first, mean, cov, sq);
+        affine_sums8(im, wp, m, off, S, wt, wr, stride, mean, cov, sq);
 #else
         WINDOW_SUMS(affine_sample)
 #endif
     }
-    for (int i = 0; i < m; ++i) {
-        float var_s = sq[i] - mean[i] * mean[i], c = 2.0f;
-        if (var_s > 1e-5f && var_r[i] > 1e-5f)
-            c = clampf(1.0f - cov[i] / sqrtf(maxf(var_r[i] * var_s, 1e-12f)), 0.0f, 2.0f);
-        cost[i] = c;
+    for (int i = 0; i < m; ++i) { /* no branch: the loop vectorises */
+        float var_s = sq[i] - mean[i] * mean[i];
+        float c = clampf(1.0f - cov[i] / sqrtf(maxf(var_r[i] * var_s, 1e-12f)), 0.0f, 2.0f);
+        cost[i] = var_s > 1e-5f && var_r[i] > 1e-5f ? c : 2.0f;
     }
 }
 
-/* The forward-backward reprojection error (px, capped at gmax) of reference pixel (x, y)
- * through source pixel (sx, sy) and the source's depth there (PatchMatch._reprojection_error). */
-INLINE float reprojection_error(const SourceView *v, const float *K_r, int64_t sx, int64_t sy,
-                                float x, float y, float gmax) {
-    float ds = v->depth[sy * v->w + sx];
-    if (!(ds > 0)) return gmax;
+/* The geometric term of the block's pixels: gw times the forward-backward reprojection
+ * error (px, capped at gmax) of reference pixel (px, py) through its source pixel (sx, sy)
+ * and the source's depth ds there (0: none), gw * gmax where the view does not count
+ * (PatchMatch._reprojection_error). No branch: the loop vectorises. */
+INLINE void geometric_term(const SourceView *v, const float *restrict K_r, int m,
+                           const float *restrict px, const float *restrict py,
+                           const float *restrict sx, const float *restrict sy,
+                           const float *restrict ds, const uint8_t *restrict counts,
+                           float gw, float gmax, float *restrict out) {
     const float *Ki = v->K_inv, *R = v->R, *t = v->t;
-    float X[3], Y[3];
-    for (int r = 0; r < 3; ++r) /* X_s = K_s^-1 (sx, sy, 1) d_s - t */
-        X[r] = (Ki[3 * r] * (float)sx + Ki[3 * r + 1] * (float)sy + Ki[3 * r + 2]) * ds - t[r];
-    for (int r = 0; r < 3; ++r) /* X_r = R^T X */
-        Y[r] = R[r] * X[0] + R[3 + r] * X[1] + R[6 + r] * X[2];
-    float pz = K_r[6] * Y[0] + K_r[7] * Y[1] + K_r[8] * Y[2];
-    if (!(pz > 0)) return gmax;
-    float bx = (K_r[0] * Y[0] + K_r[1] * Y[1] + K_r[2] * Y[2]) / pz - x;
-    float by = (K_r[3] * Y[0] + K_r[4] * Y[1] + K_r[5] * Y[2]) / pz - y;
-    float err = sqrtf(bx * bx + by * by);
-    return err < gmax ? err : gmax;
+    for (int i = 0; i < m; ++i) {
+        float X[3], Y[3];
+        for (int r = 0; r < 3; ++r) /* X_s = K_s^-1 (sx, sy, 1) d_s - t */
+            X[r] = (Ki[3 * r] * sx[i] + Ki[3 * r + 1] * sy[i] + Ki[3 * r + 2]) * ds[i] - t[r];
+        for (int r = 0; r < 3; ++r) /* X_r = R^T X */
+            Y[r] = R[r] * X[0] + R[3 + r] * X[1] + R[6 + r] * X[2];
+        float pz = K_r[6] * Y[0] + K_r[7] * Y[1] + K_r[8] * Y[2];
+        float bx = (K_r[0] * Y[0] + K_r[1] * Y[1] + K_r[2] * Y[2]) / pz - px[i];
+        float by = (K_r[3] * Y[0] + K_r[4] * Y[1] + K_r[5] * Y[2]) / pz - py[i];
+        float err = sqrtf(bx * bx + by * by); /* NaN or inf where pz is 0: not kept below */
+        int kept = counts[i] && ds[i] > 0 && pz > 0 && err < gmax;
+        out[i] = gw * (kept ? err : gmax);
+    }
 }
 
 /* A block of pixels and their reference side, gathered once for every view and hypothesis:
@@ -243,66 +273,70 @@ typedef struct {
     int m;
     float px[BLOCK], py[BLOCK], var[BLOCK];
     float *wt, *wr, *ax, *ay, *awt, *awr, *avar;
+    float *m0, *m1, *m2, *z; /* [K x BLOCK] each hypothesis's plane m and depth */
 } Block;
 
 /* One view's cost [K x N] (Eq. 19, plus the geometric term where the view has a depth map)
- * and Eq. 17 validity [K x N] at the block of pixels from n0. */
+ * and Eq. 17 validity [K x N] at the block of pixels from n0. Each step is a loop over the
+ * block's pixels; only the lookups in the source's mask and depth map are scalar. */
 static void view_cost(const SourceView *v, const Block *blk, int64_t n0, int64_t N,
-                      const float *restrict K_r, float gw, float gmax,
-                      const float *restrict depth, const float *restrict mk, int64_t K,
+                      const float *restrict K_r, float gw, float gmax, int64_t K,
                       const float *restrict off, int64_t S, int64_t na,
                       const float *restrict aoff, int64_t Sa, float lam, int32_t exact,
                       float *restrict cost, uint8_t *restrict ok) {
-    const int64_t h = v->h, w = v->w;
+    const int32_t h = (int32_t)v->h, w = (int32_t)v->w;
     const float *A = v->A, *b = v->b;
-    const Image im = {v->grey, (int32_t)w, (int32_t)h, 0.5f * (float)(w - 1),
-                      0.5f * (float)(h - 1)};
+    const Image im = {v->quad, w, h, 0.5f * (float)(w - 1), 0.5f * (float)(h - 1)};
     const int m = blk->m;
+    const float *px = blk->px, *py = blk->py;
     for (int64_t k = 0; k < K; ++k) {
         const int64_t kn = k * N + n0;
-        Warp wp;
-        float cols[BLOCK][6]; /* H's first two columns, kept for the anchors */
-        float mz[BLOCK][3], centre[BLOCK], geometric[BLOCK];
+        Warp hom, wp; /* hom: the homographies, exact terms; wp: the windows sampled */
+        ALIGNED float sxf[BLOCK], syf[BLOCK], ds[BLOCK], centre[BLOCK], geometric[BLOCK];
+        ALIGNED int32_t at[BLOCK];
+        ALIGNED uint8_t counts[BLOCK];
+        const float *m0 = blk->m0 + k * BLOCK, *m1 = blk->m1 + k * BLOCK;
+        const float *m2 = blk->m2 + k * BLOCK, *z = blk->z + k * BLOCK;
         for (int i = 0; i < m; ++i) {
-            const float *mi = mk + (kn + i) * 3, z = depth[kn + i];
-            const float p[3] = {blk->px[i], blk->py[i], 1.0f};
-            float q[3];
-            for (int r = 0; r < 3; ++r) {
-                /* H p = A p + b / z (m . p = -1 / z on the plane); columns A_j - b m_j */
-                q[r] = A[3 * r] * p[0] + A[3 * r + 1] * p[1] + A[3 * r + 2] + b[r] / z;
-                cols[i][r] = A[3 * r] - b[r] * mi[0];
-                cols[i][3 + r] = A[3 * r + 1] - b[r] * mi[1];
-            }
-            mz[i][0] = mi[0], mz[i][1] = mi[1], mz[i][2] = mi[2];
-            set_warp(&wp, i, q, cols[i], cols[i] + 3, &im, exact);
-            /* Eq. 17: the nearest source pixel of the projected centre */
-            float zc = q[2], inv = 1.0f / maxf(zc, 1e-8f);
-            float sxf = rintf((q[0] * inv + 1.0f) * im.sx);
-            float syf = rintf((q[1] * inv + 1.0f) * im.sy);
-            int inside = zc > 1e-8f && sxf >= 0.0f && sxf < (float)w && syf >= 0.0f &&
-                         syf < (float)h;
-            int64_t fx = (int64_t)clampf(sxf, 0.0f, (float)(w - 1));
-            int64_t fy = (int64_t)clampf(syf, 0.0f, (float)(h - 1));
-            int valid = inside && v->valid[fy * w + fx];
-            ok[kn + i] = (uint8_t)valid;
-            geometric[i] = 0.0f;
-            if (v->depth != NULL)
-                geometric[i] =
-                    gw * (valid ? reprojection_error(v, K_r, fx, fy, p[0], p[1], gmax) : gmax);
+            /* H p = A p + b / z (m . p = -1 / z on the plane); columns A_j - b m_j */
+            hom.q0[i] = A[0] * px[i] + A[1] * py[i] + A[2] + b[0] / z[i];
+            hom.q1[i] = A[3] * px[i] + A[4] * py[i] + A[5] + b[1] / z[i];
+            hom.q2[i] = A[6] * px[i] + A[7] * py[i] + A[8] + b[2] / z[i];
+            hom.a0[i] = A[0] - b[0] * m0[i], hom.b0[i] = A[1] - b[0] * m1[i];
+            hom.a1[i] = A[3] - b[1] * m0[i], hom.b1[i] = A[4] - b[1] * m1[i];
+            hom.a2[i] = A[6] - b[2] * m0[i], hom.b2[i] = A[7] - b[2] * m1[i];
+            /* Eq. 17: the nearest source pixel of the projected centre, -1 outside */
+            float zc = hom.q2[i], inv = 1.0f / maxf(zc, 1e-8f);
+            float x = rintf((hom.q0[i] * inv + 1.0f) * im.sx);
+            float y = rintf((hom.q1[i] * inv + 1.0f) * im.sy);
+            int inside = zc > 1e-8f && x >= 0.0f && x < (float)w && y >= 0.0f && y < (float)h;
+            sxf[i] = clampf(x, 0.0f, (float)(w - 1)), syf[i] = clampf(y, 0.0f, (float)(h - 1));
+            at[i] = inside ? (int32_t)syf[i] * w + (int32_t)sxf[i] : -1;
         }
+        for (int i = 0; i < m; ++i) {
+            counts[i] = at[i] >= 0 && v->valid[at[i]];
+            ok[kn + i] = counts[i];
+        }
+        if (v->depth != NULL) {
+            for (int i = 0; i < m; ++i) ds[i] = counts[i] ? v->depth[at[i]] : 0.0f;
+            geometric_term(v, K_r, m, px, py, sxf, syf, ds, counts, gw, gmax, geometric);
+        } else {
+            for (int i = 0; i < m; ++i) geometric[i] = 0.0f;
+        }
+        set_warps(&wp, hom.q0, hom.q1, hom.q2, &hom, m, &im, exact);
         window_cost(&im, &wp, m, exact, off, S, blk->wt, blk->wr, BLOCK, blk->var, centre);
         if (na > 0) { /* Eq. 19: the centre term and the mean over mask-valid anchors */
-            float sum[BLOCK] = {0}, count[BLOCK] = {0}, anchor[BLOCK];
+            ALIGNED float sum[BLOCK] = {0}, count[BLOCK] = {0}, anchor[BLOCK];
+            ALIGNED float q0[BLOCK], q1[BLOCK], q2[BLOCK];
             for (int64_t a = 0; a < na; ++a) {
                 const float *ax = blk->ax + a * BLOCK, *ay = blk->ay + a * BLOCK;
-                for (int i = 0; i < m; ++i) {
-                    /* H q = A q - b (m . q) at the anchor pixel q */
-                    float mq = mz[i][0] * ax[i] + mz[i][1] * ay[i] + mz[i][2], q[3];
-                    for (int r = 0; r < 3; ++r)
-                        q[r] = A[3 * r] * ax[i] + A[3 * r + 1] * ay[i] + A[3 * r + 2] -
-                               b[r] * mq;
-                    set_warp(&wp, i, q, cols[i], cols[i] + 3, &im, exact);
+                for (int i = 0; i < m; ++i) { /* H q = A q - b (m . q) at the anchor pixel q */
+                    float mq = m0[i] * ax[i] + m1[i] * ay[i] + m2[i];
+                    q0[i] = A[0] * ax[i] + A[1] * ay[i] + A[2] - b[0] * mq;
+                    q1[i] = A[3] * ax[i] + A[4] * ay[i] + A[5] - b[1] * mq;
+                    q2[i] = A[6] * ax[i] + A[7] * ay[i] + A[8] - b[2] * mq;
                 }
+                set_warps(&wp, q0, q1, q2, &hom, m, &im, exact);
                 window_cost(&im, &wp, m, exact, aoff, Sa, blk->awt + a * BLOCK,
                             blk->awr + a * BLOCK, na * BLOCK, blk->avar + a * BLOCK, anchor);
                 const float *has = blk->ax + (na + a) * BLOCK; /* 1 = a real anchor */
@@ -320,7 +354,10 @@ static void view_cost(const SourceView *v, const Block *blk, int64_t n0, int64_t
  * anchors [na x N] (flat, -1 = none), their statistics gathered from the whole-image ones
  * (wt_all, wr_all [S x HW], var_all [HW]; the anchor window's likewise). */
 static void gather_block(Block *blk, int64_t n0, int64_t N, const int64_t *restrict idx,
-                         int64_t row, int64_t HW, int64_t S, const float *restrict wt_all,
+                         const float *restrict K_inv, const float *restrict rays,
+                         const float *restrict depth, const float *restrict normal, int64_t K,
+                         uint8_t *restrict front, int64_t row, int64_t HW, int64_t S,
+                         const float *restrict wt_all,
                          const float *restrict wr_all, const float *restrict var_all,
                          int64_t na, const int64_t *restrict anchors, int64_t Sa,
                          const float *restrict awt_all, const float *restrict awr_all,
@@ -330,6 +367,22 @@ static void gather_block(Block *blk, int64_t n0, int64_t N, const int64_t *restr
         int64_t p = idx[n0 + i];
         blk->px[i] = (float)(p % row), blk->py[i] = (float)(p / row), blk->var[i] = var_all[p];
     }
+    /* the planes n . X + d = 0 through X = z K_r^-1 p, as m = n / d times K_r^-1 (a row
+     * vector): d = -z n . ray, and a plane seen from behind (d <= 0) is none at all */
+    for (int i = 0; i < m; ++i) {
+        const float *ray = rays + 3 * idx[n0 + i];
+        for (int64_t k = 0; k < K; ++k) {
+            const float *nk = normal + ((n0 + i) * K + k) * 3, z = depth[(n0 + i) * K + k];
+            float d = -z * (nk[0] * ray[0] + nk[1] * ray[1] + nk[2] * ray[2]);
+            float inv = 1.0f / maxf(d, 1e-9f);
+            float n0_ = nk[0] * inv, n1_ = nk[1] * inv, n2_ = nk[2] * inv;
+            blk->m0[k * BLOCK + i] = n0_ * K_inv[0] + n1_ * K_inv[3] + n2_ * K_inv[6];
+            blk->m1[k * BLOCK + i] = n0_ * K_inv[1] + n1_ * K_inv[4] + n2_ * K_inv[7];
+            blk->m2[k * BLOCK + i] = n0_ * K_inv[2] + n1_ * K_inv[5] + n2_ * K_inv[8];
+            blk->z[k * BLOCK + i] = z;
+            front[k * N + n0 + i] = d > 1e-9f;
+        }
+    }
     for (int64_t j = 0; j < S; ++j)
         for (int i = 0; i < m; ++i) {
             blk->wt[j * BLOCK + i] = wt_all[j * HW + idx[n0 + i]];
@@ -337,7 +390,7 @@ static void gather_block(Block *blk, int64_t n0, int64_t N, const int64_t *restr
         }
     for (int64_t a = 0; a < na; ++a)
         for (int i = 0; i < m; ++i) {
-            int64_t q = anchors[a * N + n0 + i], p = q < 0 ? 0 : q; /* none: pixel 0, unused */
+            int64_t q = anchors[(n0 + i) * na + a], p = q < 0 ? 0 : q; /* none: pixel 0 */
             blk->ax[a * BLOCK + i] = (float)(p % row), blk->ay[a * BLOCK + i] = (float)(p / row);
             blk->ax[(na + a) * BLOCK + i] = q < 0 ? 0.0f : 1.0f;
             blk->avar[a * BLOCK + i] = avar_all[p];
@@ -360,8 +413,9 @@ int colmask_vectorised(void) {
 
 /* Returns 0, or -1 when the block buffers cannot be allocated. */
 int colmask_cost(const SourceView *restrict views, int64_t V, const float *restrict K_r,
-                 float gw, float gmax, const int64_t *restrict idx, int64_t row, int64_t HW,
-                 const float *restrict depth, const float *restrict mk, int64_t K, int64_t N,
+                 const float *restrict K_inv, const float *restrict rays, float gw, float gmax,
+                 const int64_t *restrict idx, int64_t row, int64_t HW,
+                 const float *restrict depth, const float *restrict normal, int64_t K, int64_t N,
                  const float *restrict off, int64_t S, const float *restrict wt_all,
                  const float *restrict wr_all, const float *restrict var_all, int64_t na,
                  const int64_t *restrict anchors, const float *restrict aoff, int64_t Sa,
@@ -370,20 +424,24 @@ int colmask_cost(const SourceView *restrict views, int64_t V, const float *restr
                  float lo, float hi, float *restrict scratch, uint8_t *restrict scratch_ok,
                  float *restrict out) {
     Block blk;
-    float *buffer = malloc(sizeof(float) * BLOCK * (2 * S + na * (2 * Sa + 4)));
+    float *buffer = malloc(sizeof(float) * BLOCK * (2 * S + na * (2 * Sa + 4) + 4 * K));
     if (buffer == NULL) return -1;
     blk.wt = buffer, blk.wr = blk.wt + S * BLOCK, blk.awt = blk.wr + S * BLOCK;
     blk.awr = blk.awt + Sa * na * BLOCK, blk.avar = blk.awr + Sa * na * BLOCK;
     blk.ay = blk.avar + na * BLOCK, blk.ax = blk.ay + na * BLOCK; /* ax, then the has flags */
+    blk.m0 = blk.ax + 2 * na * BLOCK, blk.m1 = blk.m0 + K * BLOCK, blk.m2 = blk.m1 + K * BLOCK;
+    blk.z = blk.m2 + K * BLOCK;
     /* block by block, every view and hypothesis: the block's reference side stays in the
      * cache meanwhile */
     const int64_t KN = K * N;
+    const uint8_t *front = scratch_ok + V * KN;
     for (int64_t n0 = 0; n0 < N; n0 += BLOCK) {
-        gather_block(&blk, n0, N, idx, row, HW, S, wt_all, wr_all, var_all, na, anchors, Sa,
-                     awt_all, awr_all, avar_all);
+        gather_block(&blk, n0, N, idx, K_inv, rays, depth, normal, K, scratch_ok + V * KN, row,
+                     HW, S, wt_all, wr_all, var_all, na, anchors, Sa, awt_all, awr_all,
+                     avar_all);
         for (int64_t v = 0; v < V; ++v)
-            view_cost(views + v, &blk, n0, N, K_r, gw, gmax, depth, mk, K, off, S, na, aoff,
-                      Sa, lam, exact, scratch + v * KN, scratch_ok + v * KN);
+            view_cost(views + v, &blk, n0, N, K_r, gw, gmax, K, off, S, na, aoff, Sa, lam, exact,
+                      scratch + v * KN, scratch_ok + v * KN);
     }
     free(buffer);
     /* ACMM's view selection: a view's weight is the mean likelihood of its good costs over
@@ -402,14 +460,55 @@ int colmask_cost(const SourceView *restrict views, int64_t V, const float *restr
             sum += weight[v];
         }
         for (int64_t k = 0; k < K; ++k) {
-            float total = 0.0f, acc = 0.0f, z = depth[k * N + n];
+            float total = 0.0f, acc = 0.0f, z = depth[n * K + k];
             for (int64_t v = 0; v < V && v < 64; ++v) {
                 float wv = scratch_ok[v * KN + k * N + n] ? (sum > 0 ? weight[v] : 1.0f) : 0.0f;
                 total += wv, acc += wv * scratch[v * KN + k * N + n];
             }
-            int keep = total > 0 && z >= lo && z <= hi && isfinite(z);
-            out[k * N + n] = keep ? acc / maxf(total, 1e-12f) : INFINITY;
+            int keep = total > 0 && z >= lo && z <= hi && isfinite(z) && front[k * N + n];
+            out[n * K + k] = keep ? acc / maxf(total, 1e-12f) : INFINITY;
         }
     }
     return 0;
+}
+
+/* ACMM's propagation candidates (PatchMatch._propagate): for each pixel idx[n] (flat, W a
+ * row) and region r (offsets off [M x 2], region r the rows start[r] to start[r + 1] - 1),
+ * the neighbour of lowest cost (the first of equal ones; +inf outside the image), and its
+ * plane [z_out [N x R], n_out [N x R x 3]] met along the pixel's ray: its own depth where
+ * the plane does not face the ray, the pixel's own plane where the neighbour has no finite
+ * cost. cost, depth [HW]; normal, rays [HW x 3]. */
+void colmask_propagate(const float *restrict cost, const float *restrict depth,
+                       const float *restrict normal, const float *restrict rays, int64_t H,
+                       int64_t W, const int64_t *restrict idx, int64_t N,
+                       const int32_t *restrict off, const int64_t *restrict start, int64_t R,
+                       float *restrict z_out, float *restrict n_out) {
+    for (int64_t n = 0; n < N; ++n) {
+        const int64_t p = idx[n], x = p % W, y = p / W;
+        const float *ray = rays + 3 * p;
+        for (int64_t r = 0; r < R; ++r) {
+            int64_t best = start[r];
+            float low = INFINITY;
+            for (int64_t j = start[r]; j < start[r + 1]; ++j) {
+                int64_t cx = x + off[2 * j], cy = y + off[2 * j + 1];
+                float c = cx >= 0 && cx < W && cy >= 0 && cy < H ? cost[cy * W + cx] : INFINITY;
+                if (c < low) low = c, best = j;
+            }
+            int64_t cx = x + off[2 * best], cy = y + off[2 * best + 1];
+            cx = cx < 0 ? 0 : cx >= W ? W - 1 : cx, cy = cy < 0 ? 0 : cy >= H ? H - 1 : cy;
+            const int64_t q = cy * W + cx;
+            const float *nq = normal + 3 * q, *rq = rays + 3 * q;
+            float *zo = z_out + n * R + r, *no = n_out + 3 * (n * R + r);
+            if (!isfinite(cost[q])) { /* unusable: the pixel's own hypothesis */
+                *zo = depth[p], no[0] = normal[3 * p], no[1] = normal[3 * p + 1];
+                no[2] = normal[3 * p + 2];
+                continue;
+            }
+            float denom = nq[0] * ray[0] + nq[1] * ray[1] + nq[2] * ray[2];
+            float along = nq[0] * rq[0] + nq[1] * rq[1] + nq[2] * rq[2];
+            float z = depth[q] * along / (fabsf(denom) > 1e-6f ? denom : 1.0f);
+            *zo = denom < -1e-6f && z > 0 ? z : depth[q];
+            no[0] = nq[0], no[1] = nq[1], no[2] = nq[2];
+        }
+    }
 }

@@ -412,6 +412,7 @@ class PatchMatch:
             torch.as_tensor(r, device=self.device) for r in _propagation_regions(options.far_lines)
         ]
         self.pad = int(max(max(abs(r).max() for r in _propagation_regions(options.far_lines)), 1))
+        self.native_regions = native.Regions(self.regions) if self.native else None
 
     # --- public -------------------------------------------------------------------------
 
@@ -661,39 +662,40 @@ class PatchMatch:
         return out
 
     def _evaluate_batch(self, st, idx, depth, normal, it, deformable):
-        """``_evaluate`` of one batch, worked hypothesis-major: [K x N] planes with the pixels
-        running along them, the layout ``affine_grid`` and ``ncc_cost`` take. Returns [N x K]."""
+        """``_evaluate`` of one batch. PyTorch works it hypothesis-major: [K x N] planes with
+        the pixels running along them, the layout ``affine_grid`` and ``ncc_cost`` take.
+        Returns [N x K]."""
+        anchors = st.anchors[idx] if deformable else None  # [N x A], -1 = none
+        if anchors is not None and not (anchors >= 0).any():
+            anchors = None
+        if self.native:  # ncc.c: the planes, the costs and their aggregation in one call
+            return self._native_cost(st, idx, depth, normal, anchors, it)
         depth = depth.T.contiguous()  # [K x N]
         normal = normal.transpose(0, 1).contiguous()  # [K x N x 3]
         rays = st.rays[idx]  # [N x 3]
         # plane n.X + d = 0 through X = z K^-1 p; m = n / d as a row vector times K_r^-1
         d = -depth * (normal * rays).sum(-1)  # [K x N]
         mK = (normal / d.clamp_min(1e-9)[..., None]) @ st.K_inv  # [K x N x 3]
-        anchors = st.anchors[idx].T if deformable else None  # [A x N], -1 = none
-        if anchors is not None and not (anchors >= 0).any():
-            anchors = None
-        if self.native:
-            agg = self._native_cost(st, idx, depth, mK, anchors, it)
-        else:
-            costs, valids = [], []
-            for v, (c, ok, flat) in enumerate(self._view_costs_torch(st, idx, depth, mK, anchors)):
-                if self.geometric and self.src_depth[v] is not None:
-                    c = c + self.o.geometric_weight * self._reprojection_error(st, v, idx, flat, ok)
-                costs.append(c)
-                valids.append(ok)
-            agg = self._aggregate(torch.stack(costs, -1), torch.stack(valids, -1), it, depth, st)
+        anchors = None if anchors is None else anchors.T  # [A x N]
+        costs, valids = [], []
+        for v, (c, ok, flat) in enumerate(self._view_costs_torch(st, idx, depth, mK, anchors)):
+            if self.geometric and self.src_depth[v] is not None:
+                c = c + self.o.geometric_weight * self._reprojection_error(st, v, idx, flat, ok)
+            costs.append(c)
+            valids.append(ok)
+        agg = self._aggregate(torch.stack(costs, -1), torch.stack(valids, -1), it, depth, st)
         # a plane seen from behind (n . ray >= 0) is no hypothesis at all
         return torch.where(d > 1e-9, agg, torch.full_like(agg, math.inf)).T
 
-    def _native_cost(self, st, idx, depth, mK, anchors, it):
-        """The aggregated cost [K x N] from ncc.c: ``_view_costs_torch``, the geometric term
-        and ``_aggregate`` in one call."""
+    def _native_cost(self, st, idx, depth, normal, anchors, it):
+        """The aggregated cost [N x K] from ncc.c: the planes, ``_view_costs_torch``, the
+        geometric term and ``_aggregate`` in one call."""
         anchor_args = None
         if anchors is not None:
             anchor_args = (anchors, self.anchor_window_f, self._window_stats(st, "anchor"))
         return native.cost(
-            self.native_views, st.frame.K, idx, st.W, depth, mK, self.window_f,
-            self._window_stats(st, "centre"), anchor_args,
+            self.native_views, st.frame.K, st.K_inv, st.rays, idx, st.W, depth, normal,
+            self.window_f, self._window_stats(st, "centre"), anchor_args,
             centre_weight=self.o.centre_weight, exact=not self.o.affine_window,
             good=self._good_cost(it), depth_range=(st.lo, st.hi),
             geometric_weight=self.o.geometric_weight if self.geometric else 0.0,
@@ -851,6 +853,14 @@ class PatchMatch:
 
     def _propagate(self, st: _Reference, idx: torch.Tensor, it: int) -> None:
         """Try the best (lowest own cost) neighbour of each of the 8 regions, plane-extrapolated."""
+        self._keep_best(st, idx, *self._propagation_candidates(st, idx), it)
+
+    def _propagation_candidates(self, st: _Reference, idx: torch.Tensor):
+        """Per pixel of ``idx`` [N] and region, the neighbour of lowest cost (the first of
+        equal ones), its plane met along the pixel's ray: depth [N x R], normal [N x R x 3]."""
+        if self.native:  # ncc.c: the same candidates, without [N x M] index tensors
+            return native.propagate(self.native_regions, st.cost, st.depth, st.normal, st.rays,
+                                    (st.H, st.W), idx)
         P, H, W = self.pad, st.H, st.W
         cost_pad = F.pad(st.cost.reshape(1, H, W), (P, P, P, P), value=math.inf).reshape(-1)
         Wp = W + 2 * P
@@ -879,7 +889,7 @@ class PatchMatch:
         usable = torch.isfinite(st.cost[nb])
         z = torch.where(usable, z, st.depth[idx, None])
         n_nb = torch.where(usable[..., None], n_nb, st.normal[idx, None])
-        self._keep_best(st, idx, z, n_nb, it)
+        return z, n_nb
 
     def _refine(self, st: _Reference, idx: torch.Tensor, it: int) -> None:
         """Random and perturbed hypotheses around the current one (ACMM/APD refinement)."""
