@@ -34,6 +34,7 @@
 #include <math.h>
 #include <stdint.h>
 #include <stdlib.h>
+#include <string.h>
 #if defined(__AVX2__) && defined(__FMA__)
 #include <immintrin.h>
 #endif
@@ -196,11 +197,16 @@ INLINE __m256 affine_sample8(const Image *im, const Warp8 *w, __m256 dx, __m256 
 }
 
 /* WINDOW_SUMS(affine_sample), 8 pixels at a time, each 8 through the whole window with
- * its warp and sums in registers. */
+ * its warp and sums in registers; 8 pixels of which the view counts for none (``counts``
+ * [BLOCK], 0 past m) keep zero sums, a cost of 2 that the aggregation never reads. */
 INLINE void affine_sums8(const Image *im, const Warp *wp, int m, const float *restrict off,
                          int64_t S, const float *restrict wt, const float *restrict wr,
-                         int64_t stride, float *mean, float *cov, float *sq) {
+                         int64_t stride, const uint8_t *restrict counts, float *mean,
+                         float *cov, float *sq) {
     for (int i = 0; i < m; i += 8) {
+        uint64_t any;
+        memcpy(&any, counts + i, sizeof any);
+        if (any == 0) continue;
         const Warp8 w = warp8(wp, i);
         const __m256 f = affine_sample8(im, &w, _mm256_set1_ps(off[0]), _mm256_set1_ps(off[1]));
         __m256 sm = _mm256_setzero_ps(), sc = sm, ss = sm;
@@ -222,14 +228,15 @@ INLINE void affine_sums8(const Image *im, const Warp *wp, int m, const float *re
 INLINE void window_cost(const Image *im, const Warp *wp, int m, int exact,
                         const float *restrict off, int64_t S, const float *restrict wt,
                         const float *restrict wr, int64_t stride,
-                        const float *restrict var_r, float *restrict cost) {
+                        const float *restrict var_r, const uint8_t *restrict counts,
+                        float *restrict cost) {
     ALIGNED float first[BLOCK], mean[BLOCK], cov[BLOCK], sq[BLOCK];
     for (int i = 0; i < BLOCK; ++i) mean[i] = cov[i] = sq[i] = 0.0f;
     if (exact) {
         WINDOW_SUMS(exact_sample)
     } else {
 #if defined(__AVX2__) && defined(__FMA__)
-        affine_sums8(im, wp, m, off, S, wt, wr, stride, mean, cov, sq);
+        affine_sums8(im, wp, m, off, S, wt, wr, stride, counts, mean, cov, sq);
 #else
         WINDOW_SUMS(affine_sample)
 #endif
@@ -317,6 +324,7 @@ static void view_cost(const SourceView *v, const Block *blk, int64_t n0, int64_t
             counts[i] = at[i] >= 0 && v->valid[at[i]];
             ok[kn + i] = counts[i];
         }
+        for (int i = m; i < BLOCK; ++i) counts[i] = 0;
         if (v->depth != NULL) {
             for (int i = 0; i < m; ++i) ds[i] = counts[i] ? v->depth[at[i]] : 0.0f;
             geometric_term(v, K_r, m, px, py, sxf, syf, ds, counts, gw, gmax, geometric);
@@ -324,7 +332,8 @@ static void view_cost(const SourceView *v, const Block *blk, int64_t n0, int64_t
             for (int i = 0; i < m; ++i) geometric[i] = 0.0f;
         }
         set_warps(&wp, hom.q0, hom.q1, hom.q2, &hom, m, &im, exact);
-        window_cost(&im, &wp, m, exact, off, S, blk->wt, blk->wr, BLOCK, blk->var, centre);
+        window_cost(&im, &wp, m, exact, off, S, blk->wt, blk->wr, BLOCK, blk->var, counts,
+                    centre);
         if (na > 0) { /* Eq. 19: the centre term and the mean over mask-valid anchors */
             ALIGNED float sum[BLOCK] = {0}, count[BLOCK] = {0}, anchor[BLOCK];
             ALIGNED float q0[BLOCK], q1[BLOCK], q2[BLOCK];
@@ -338,7 +347,8 @@ static void view_cost(const SourceView *v, const Block *blk, int64_t n0, int64_t
                 }
                 set_warps(&wp, q0, q1, q2, &hom, m, &im, exact);
                 window_cost(&im, &wp, m, exact, aoff, Sa, blk->awt + a * BLOCK,
-                            blk->awr + a * BLOCK, na * BLOCK, blk->avar + a * BLOCK, anchor);
+                            blk->awr + a * BLOCK, na * BLOCK, blk->avar + a * BLOCK, counts,
+                            anchor);
                 const float *has = blk->ax + (na + a) * BLOCK; /* 1 = a real anchor */
                 for (int i = 0; i < m; ++i) sum[i] += has[i] * anchor[i], count[i] += has[i];
             }
