@@ -197,6 +197,22 @@ def test_native_propagation_candidates_are_the_torch_ones(plane):
 
 
 @needs_cc
+@pytest.mark.parametrize("which", ["centre", "anchor"])
+def test_native_window_stats_are_the_torch_ones(plane, which):
+    """The reference windows' bilateral weights, centred samples and variance for every
+    pixel, clamped at the border: the same to float32 rounding."""
+    pm_n, st_n, _, _, _ = _hypotheses(plane, "native", affine=True)
+    pm_t, st_t, _, _, _ = _hypotheses(plane, "torch", affine=True)
+    for native_t, torch_t in zip(pm_n._window_stats(st_n, which),
+                                 pm_t._window_stats(st_t, which), strict=True):
+        assert native_t.shape == torch_t.shape
+        assert torch.allclose(native_t, torch_t, rtol=1e-4, atol=1e-4)
+    w = pm_n._window_stats(st_n, which)[0]
+    assert torch.allclose(w.sum(0), torch.ones(st_n.H * st_n.W), atol=1e-5)
+    assert float(w.std(0).mean()) > 1e-3  # the weights vary: the bilateral term is there
+
+
+@needs_cc
 def test_library_is_built_once_into_the_cache(fresh_library):
     lib = native.build()
     assert native.vectorised() == _avx2_fma()  # -march=native took the CPU's AVX2

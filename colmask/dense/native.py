@@ -137,6 +137,8 @@ def _load() -> ctypes.CDLL | NativeUnavailable:
     lib.colmask_vectorised.argtypes, lib.colmask_vectorised.restype = [], ctypes.c_int
     lib.colmask_propagate.argtypes = [p, p, p, p, i64, i64, p, i64, p, p, i64, p, p]
     lib.colmask_propagate.restype = None
+    lib.colmask_window_stats.argtypes = [p, i64, i64, p, i64, f32, f32, p, p, p]
+    lib.colmask_window_stats.restype = ctypes.c_int
     return lib
 
 
@@ -319,3 +321,22 @@ def propagate(regions: Regions, cost, depth, normal, rays, shape: tuple[int, int
                           h, w, idx.data_ptr(), len(idx), regions.offsets.data_ptr(),
                           regions.start.data_ptr(), len(regions), z.data_ptr(), n.data_ptr())
     return z, n
+
+
+def window_stats(gray, offsets, sigma_spatial: float, sigma_color: float):
+    """``PatchMatch._window_stats`` for every pixel of ``gray`` [H x W]: the bilateral
+    weights w [S x HW] of the window ``offsets`` [S x 2] (integer px, clamped at the border),
+    w times the samples minus their weighted mean [S x HW], and the weighted variance [HW]."""
+    lib = _library()
+    gray, offsets = _c(gray), _c(offsets, torch.int32)
+    h, w = gray.shape
+    if offsets.ndim != 2 or offsets.shape[1] != 2:
+        raise ValueError("native.window_stats: offsets must be [S x 2]")
+    weights = torch.empty(len(offsets), h * w)
+    centred, var = torch.empty_like(weights), torch.empty(h * w)
+    status = lib.colmask_window_stats(gray.data_ptr(), h, w, offsets.data_ptr(), len(offsets),
+                                      sigma_spatial, sigma_color, weights.data_ptr(),
+                                      centred.data_ptr(), var.data_ptr())
+    if status != 0:
+        raise MemoryError("the native kernel could not allocate its window buffer")
+    return weights, centred, var

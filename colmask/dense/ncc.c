@@ -522,3 +522,41 @@ void colmask_propagate(const float *restrict cost, const float *restrict depth,
         }
     }
 }
+
+/* The reference side of the cost for every pixel of a grey image [H x W]
+ * (PatchMatch._window_stats): over the window's offsets off [S x 2] (clamped at the
+ * border), the bilateral weights w [S x HW] (exp(-|o|^2 / 2 sigma_s^2 - (g - g_c)^2 /
+ * 2 sigma_c^2), normalised to sum 1), w times the samples minus their weighted mean
+ * wr [S x HW], and their weighted variance var [HW]. Returns 0, or -1 when its buffer
+ * cannot be allocated. */
+int colmask_window_stats(const float *restrict gray, int64_t H, int64_t W,
+                          const int32_t *restrict off, int64_t S, float sigma_s,
+                          float sigma_c, float *restrict w, float *restrict wr,
+                          float *restrict var) {
+    const int64_t HW = H * W;
+    const float cs = 1.0f / (2.0f * sigma_s * sigma_s), cc = 1.0f / (2.0f * sigma_c * sigma_c);
+    float *r = malloc(sizeof(float) * 2 * (size_t)S);
+    if (r == NULL) return -1;
+    float *e = r + S;
+    for (int64_t p = 0; p < HW; ++p) {
+        const int64_t x = p % W, y = p / W;
+        const float g = gray[p];
+        float sum = 0.0f, mean = 0.0f, v = 0.0f;
+        for (int64_t j = 0; j < S; ++j) {
+            int64_t sx = x + off[2 * j], sy = y + off[2 * j + 1];
+            sx = sx < 0 ? 0 : sx >= W ? W - 1 : sx, sy = sy < 0 ? 0 : sy >= H ? H - 1 : sy;
+            float dx = (float)off[2 * j], dy = (float)off[2 * j + 1];
+            r[j] = gray[sy * W + sx];
+            e[j] = expf(-(dx * dx + dy * dy) * cs - (r[j] - g) * (r[j] - g) * cc);
+            sum += e[j];
+        }
+        for (int64_t j = 0; j < S; ++j) e[j] /= sum, mean += e[j] * r[j];
+        for (int64_t j = 0; j < S; ++j) {
+            float rc = r[j] - mean;
+            w[j * HW + p] = e[j], wr[j * HW + p] = e[j] * rc, v += e[j] * rc * rc;
+        }
+        var[p] = v > 0.0f ? v : 0.0f;
+    }
+    free(r);
+    return 0;
+}

@@ -573,18 +573,25 @@ class PatchMatch:
         window; sample-major as ``ncc_cost`` takes them."""
         if which not in st.windows:
             offsets = self.window if which == "centre" else self.anchor_window
-            n = st.H * st.W
-            w = torch.empty(len(offsets), n, device=self.device)
-            wr, var = torch.empty_like(w), torch.empty(n, device=self.device)
-            step = max(1, self.o.batch_elements // len(offsets))
-            for start in range(0, n, step):
-                idx = torch.arange(start, min(start + step, n), device=self.device)
-                r, wb = self._ref_samples(st, idx, offsets, None)
-                rc = r - (wb * r).sum(-1, keepdim=True)
-                w[:, idx], wr[:, idx] = wb.T, (wb * rc).T
-                var[idx] = (wb * rc * rc).sum(-1).clamp_min(0)
-            st.windows[which] = (w, wr, var)
+            if self.native:  # ncc.c: the same, without [N x S] sample tensors
+                st.windows[which] = native.window_stats(st.gray.reshape(st.H, st.W), offsets,
+                                                        self.o.sigma_spatial, self.o.sigma_color)
+            else:
+                st.windows[which] = self._window_stats_torch(st, offsets)
         return st.windows[which]
+
+    def _window_stats_torch(self, st: _Reference, offsets: torch.Tensor):
+        n = st.H * st.W
+        w = torch.empty(len(offsets), n, device=self.device)
+        wr, var = torch.empty_like(w), torch.empty(n, device=self.device)
+        step = max(1, self.o.batch_elements // len(offsets))
+        for start in range(0, n, step):
+            idx = torch.arange(start, min(start + step, n), device=self.device)
+            r, wb = self._ref_samples(st, idx, offsets, None)
+            rc = r - (wb * r).sum(-1, keepdim=True)
+            w[:, idx], wr[:, idx] = wb.T, (wb * rc).T
+            var[idx] = (wb * rc * rc).sum(-1).clamp_min(0)
+        return w, wr, var
 
     def _find_anchors(self, st: _Reference, scale: int) -> None:
         """Per weak pixel up to ``anchor_directions`` anchors: the nearest strong, mask-valid
