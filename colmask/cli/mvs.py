@@ -56,9 +56,9 @@ def add_parser(subparsers) -> None:
     parser.add_argument(
         "--kernel", choices=KERNELS,
         help="the matching cost's implementation: 'native' is C loops built on first use with "
-        "the system C compiler (CPU only; with AVX2 2-3 times faster), 'torch' the PyTorch code "
-        "(CPU and CUDA); 'auto' takes native on a CPU where it builds with AVX2 (default: auto; "
-        "docs/dense.md, 'The native kernel')",
+        "the system C compiler (CPU only; with AVX2 about 4 times faster in paper), 'torch' "
+        "the PyTorch code (CPU and CUDA); 'auto' takes native on a CPU where it builds with "
+        "AVX2 (default: auto; docs/dense.md, 'The native kernel')",
     )
     parser.add_argument(
         "--seed", type=int,

@@ -2,9 +2,11 @@
 
 PatchMatch's cost in PyTorch writes every window sample's coordinates and grey
 level to memory and reads them back several times; ``ncc.c`` keeps them in
-registers, which makes `paper` 2-3 times faster on the CPU (docs/dense.md,
-"The native kernel"). It computes what ``PatchMatch._view_costs_torch``, the
-geometric term and ``_aggregate`` compute; those stay the reference and the CUDA path.
+registers, which makes `paper` about 4 times faster on the CPU (docs/dense.md,
+"The native kernel"). It computes what ``PatchMatch._evaluate_batch`` computes with
+``_view_costs_torch``, the geometric term and ``_aggregate``, and what
+``_propagation_candidates`` and ``_window_stats_torch`` compute; those stay the reference
+and the CUDA path.
 
 The library is compiled with the system C compiler (``$CC``, else ``cc``) into
 ``$COLMASK_CACHE`` (default ``~/.cache/colmask``), once per source text, compiler,

@@ -349,14 +349,13 @@ def resolve_kernel(kernel: str, device: torch.device) -> str:
         return "torch"
     if device.type != "cpu":
         raise native.NativeUnavailable(f"the native kernel runs on the CPU, not {device}")
-    if kernel == "native":
+    try:
         native.load()
-    elif not native.available():
-        try:
-            native.load()
-        except native.NativeUnavailable as exc:
-            warnings.warn(f"{exc}; PatchMatch's cost runs in PyTorch, 2-3 times slower",
-                          stacklevel=3)
+    except native.NativeUnavailable as exc:
+        if kernel == "native":
+            raise
+        warnings.warn(f"{exc}; PatchMatch's cost runs in PyTorch, about 4 times slower",
+                      stacklevel=3)
         return "torch"
     return "native" if kernel == "native" or native.vectorised() else "torch"
 
