@@ -91,9 +91,9 @@ def main() -> int:
                            source_depths=src_depths, full=full)
 
     start = time.perf_counter()
-    once()
+    result = once()
     warm = time.perf_counter() - start
-    best = None
+    best = None if args.repeat else (warm, float("nan"))  # --repeat 0: the first run only
     for _ in range(args.repeat):
         wall, cpu = time.perf_counter(), time.process_time()
         result = once()
