@@ -80,6 +80,7 @@ def main() -> int:
     parser.add_argument("--conditions", nargs="+", default=list(CONDITIONS), choices=CONDITIONS)
     parser.add_argument("--threads", help="colmask mvs --threads (default: the backend's)")
     parser.add_argument("--jobs", help="colmask mvs --jobs (default: the backend's)")
+    parser.add_argument("--device", help="colmask mvs --device (default its own: cpu)")
     parser.add_argument("--no-quality", action="store_true", help="speed only: skip fuse/eval")
     parser.add_argument("--compile", action="store_true", help="colmask mvs --compile")
     parser.add_argument("--kernel", choices=("auto", "native", "torch"),
@@ -124,6 +125,7 @@ def main() -> int:
             if args.normal_smoothing is not None:
                 suffix += f"-normals{args.normal_smoothing}"
             suffix += f"-{args.kernel}" if args.kernel else ""
+            suffix += f"-{args.device}" if args.device else ""
             ws = args.out / tag / f"{preset}-{cond}{suffix}"
             done = ws / "row.json"
             if args.reuse and done.is_file():
@@ -164,6 +166,7 @@ def run_mvs(args, seq: Path, ws: Path, preset: str, label: str, masks: list[str]
         *(["--jobs", args.jobs] if args.jobs else []),
         *(["--compile"] if args.compile else []),
         *(["--kernel", args.kernel] if args.kernel else []),
+        *(["--device", args.device] if args.device else []),
         *(["--seed", str(args.seed)] if args.seed else []),
         *(["--normal-smoothing", args.normal_smoothing] if args.normal_smoothing is not None
           else []),
@@ -185,11 +188,15 @@ def run_mvs(args, seq: Path, ws: Path, preset: str, label: str, masks: list[str]
         "mask_margin": mvs.get("mask_margin"),
         "normal_smoothing": mvs.get("options", {}).get("normal_smoothing", 0),
         "kernel": mvs.get("kernel", "torch"),
+        "device": mvs.get("device", "cpu"),
         "mvs_wall_s": round(mvs_s, 1),
         "mvs_cpu_s": round(cpu_s, 1),
         "mvs_s_per_image": round(mvs_s / mvs["images"], 2),
         "mvs_cpu_s_per_image": round(cpu_s / mvs["images"], 2),
         "mvs_peak_rss_mib": mvs["peak_rss_mib"],
+        "mvs_gpu_peak_mib": mvs.get("gpu_peak_mib"),
+        # the depth stage alone, from the report: no process start-up or model loading
+        "mvs_report_s_per_image": mvs["seconds_per_image"],
         "depth_points": mvs["points"],
         "load_avg_start": round(load0, 2),
         "load_avg_end": round(os.getloadavg()[0], 2),
@@ -227,22 +234,23 @@ def quality(seq: Path, ws: Path, masks: list[str]) -> dict:
 
 def print_table(results: list[dict]) -> None:
     print(
-        "\n| preset | condition | dense masks | images | s/image (wall) | CPU s/image | "
-        "peak RSS MiB | points | acc | comp | F1 | occluder floaters (distance) | "
-        "occluder-pixel points / floaters | far points | load |"
+        "\n| preset | condition | dense masks | images | device | s/image (wall) | "
+        "depth s/image | CPU s/image | peak RSS MiB | GPU peak MiB | points | acc | comp | F1 | "
+        "occluder floaters (distance) | occluder-pixel points / floaters | far points | load |"
     )
-    print("|" + " --- |" * 15)
+    print("|" + " --- |" * 18)
     for r in results:
         print(
             f"| {r['preset']} | {r['condition']} | {r.get('masks', 'gt')} | {r['images']} | "
-            f"{r['mvs_s_per_image']} | {r['mvs_cpu_s_per_image']} | {r['mvs_peak_rss_mib']} | "
+            f"{r.get('device', 'cpu')} | {r['mvs_s_per_image']} | "
+            f"{r.get('mvs_report_s_per_image', '-')} | {r['mvs_cpu_s_per_image']} | "
+            f"{r['mvs_peak_rss_mib']} | {r.get('mvs_gpu_peak_mib') or '-'} | "
             f"{r.get('fused_points', '-')} | {r.get('accuracy', '-')} | "
             f"{r.get('completeness', '-')} | {r.get('f1', '-')} | "
             f"{r.get('occluder_floaters', '-')} | {r.get('occluder_pixel_points', '-')} / "
             f"{r.get('occluder_pixel_floaters', '-')} | {r.get('far_points', '-')} | "
             f"{r['load_avg_start']}-{r['load_avg_end']} |"
         )
-
 
 if __name__ == "__main__":
     sys.exit(main())
