@@ -213,6 +213,22 @@ def test_native_window_stats_are_the_torch_ones(plane, which):
 
 
 @needs_cc
+def test_each_source_pixel_holds_its_2x2_neighbourhood():
+    """A source's 64-bit words: the pixel, its right, lower and lower-right neighbours as
+    grey levels times 256, low to high, the last column and row repeated; grey levels in
+    sixteenths are kept exactly, others rounded half to even."""
+    rng = np.random.default_rng(3)
+    gray = rng.integers(0, 255 * 16, (7, 5)).astype(np.float32) / 16
+    gray[0, 0], gray[0, 1], gray[1, 0] = 0.5 / 256, 1.5 / 256, 255.0
+    q = native.quad_image(torch.from_numpy(gray))
+    lanes = [(q >> np.uint64(16 * i)) & np.uint64(0xFFFF) for i in range(4)]
+    padded = np.rint(np.pad(gray * 256, ((0, 1), (0, 1)), mode="edge"))
+    for lane, (dy, dx) in zip(lanes, [(0, 0), (0, 1), (1, 0), (1, 1)], strict=True):
+        assert np.array_equal(lane, padded[dy:dy + 7, dx:dx + 5])
+    assert (lanes[0][0, 0], lanes[0][0, 1], lanes[0][1, 0]) == (0, 2, 65280)
+
+
+@needs_cc
 def test_library_is_built_once_into_the_cache(fresh_library):
     lib = native.build()
     assert native.vectorised() == _avx2_fma()  # -march=native took the CPU's AVX2

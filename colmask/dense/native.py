@@ -141,6 +141,7 @@ def _load() -> ctypes.CDLL | NativeUnavailable:
     lib.colmask_propagate.restype = None
     lib.colmask_window_stats.argtypes = [p, i64, i64, p, i64, f32, f32, p, p, p]
     lib.colmask_window_stats.restype = ctypes.c_int
+    lib.colmask_quad.argtypes, lib.colmask_quad.restype = [p, i64, i64, p], None
     return lib
 
 
@@ -183,12 +184,11 @@ def quad_image(gray: torch.Tensor) -> np.ndarray:
     uint16, low to high, as ``ncc.c`` samples a source (one 64-bit load per bilinear
     sample). Exact for colmask's images: integer grey levels and their INTER_AREA means over
     2 x 2 or 4 x 4 pixels are multiples of 1/16; other values are rounded to 1/256."""
-    g = np.asarray(gray.detach().cpu(), dtype=np.float32)
-    g = np.clip(np.rint(g * 256), 0, 65535).astype(np.uint64)
-    right = np.concatenate([g[:, 1:], g[:, -1:]], 1)
-    below = np.concatenate([g[1:], g[-1:]], 0)
-    corner = np.concatenate([right[1:], right[-1:]], 0)
-    return np.ascontiguousarray(g | right << 16 | below << 32 | corner << 48)
+    gray = _c(gray)
+    h, w = gray.shape
+    out = np.empty((h, w), np.uint64)
+    _library().colmask_quad(gray.data_ptr(), h, w, out.ctypes.data)
+    return out
 
 
 class SourceView(ctypes.Structure):

@@ -523,6 +523,26 @@ void colmask_propagate(const float *restrict cost, const float *restrict depth,
     }
 }
 
+/* A grey level 0-255 times 256, rounded to even, in a uint16. */
+static inline uint64_t level(float g) {
+    return (uint64_t)clampf(rintf(g * 256.0f), 0.0f, 65535.0f);
+}
+
+/* Each pixel's 2 x 2 neighbourhood of a grey image [H x W] as a source is sampled
+ * (SourceView.quad): the pixel, its right, lower and lower-right neighbours (the last
+ * column and row repeated) as four uint16 levels, low to high. */
+void colmask_quad(const float *restrict gray, int64_t H, int64_t W, uint64_t *restrict out) {
+    for (int64_t y = 0; y < H; ++y) {
+        const float *row = gray + y * W, *below = gray + (y + 1 < H ? y + 1 : y) * W;
+        uint64_t *dst = out + y * W;
+        for (int64_t x = 0; x < W; ++x) {
+            const int64_t r = x + 1 < W ? x + 1 : x;
+            dst[x] = level(row[x]) | level(row[r]) << 16 | level(below[x]) << 32
+                     | level(below[r]) << 48;
+        }
+    }
+}
+
 /* The reference side of the cost for every pixel of a grey image [H x W]
  * (PatchMatch._window_stats): over the window's offsets off [S x 2] (clamped at the
  * border), the bilateral weights w [S x HW] (exp(-|o|^2 / 2 sigma_s^2 - (g - g_c)^2 /
