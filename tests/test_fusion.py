@@ -113,10 +113,11 @@ def test_fusion_grows_the_occluders_as_the_depth_stage_does(exact, tmp_path):
     assert report["mask_margin"] == 20 and report["mask_margin_px"] == {"96x72": 3}
 
 
-def test_points_near_an_occluder_need_more_sources(exact, tmp_path):
+def test_points_near_an_occluder_need_more_sources(exact, tmp_path, capsys):
     """--near-occluder: a point from within that distance of an occluder needs
     near_occluder_consistent sources; asking for more views than exist empties the band
-    only. Bad values and a band without masks are refused."""
+    only. The default band (16 px) is on with masks; bad values and a band asked for without
+    masks are refused."""
     from colmask.dense.fusion import reference_path
     from colmask.dense.masks import DenseMasks
     from colmask.evaluation.dense import masked_references
@@ -129,7 +130,8 @@ def test_points_near_an_occluder_need_more_sources(exact, tmp_path):
     for view in ws.views:  # 8 px at 96 px wide: the band marked invalid, to count refs in it
         write_mask(band / f"{view.name}.png", ~dense.near_occluder(view, 53.4))
     masks = dict(masks_dir=root / "masks", mask_margin=0)
-    plain = fuse(root, tmp_path / "p" / "plain.ply", **masks)
+    plain = fuse(root, tmp_path / "p" / "plain.ply", **masks,
+                 options=FusionOptions(near_occluder=0))
     strict = fuse(root, tmp_path / "s" / "strict.ply", **masks, options=FusionOptions(
         near_occluder=53.4, near_occluder_consistent=99))
     assert masked_references(reference_path(plain), band).sum() > 0
@@ -138,8 +140,17 @@ def test_points_near_an_occluder_need_more_sources(exact, tmp_path):
     for bad in (FusionOptions(near_occluder=-1), FusionOptions(near_occluder_consistent=0)):
         with pytest.raises(ColmaskError, match="near-occluder"):
             fuse(root, tmp_path / "bad.ply", **masks, options=bad)
-    with pytest.raises(ColmaskError, match="needs --masks"):
-        fuse(root, tmp_path / "bad.ply", options=FusionOptions(near_occluder=10))
+    assert main(["fuse", str(root), "-o", str(tmp_path / "bad.ply"),
+                 "--near-occluder", "10"]) == 2
+    assert "needs --masks" in capsys.readouterr().err
+    # the default band: on with masks, nothing to measure from without them
+    default = fuse(root, tmp_path / "d" / "default.ply", **masks)
+    options = json.loads((default.parent / "fuse_report.json").read_text())["options"]
+    assert (options["near_occluder"], options["near_occluder_consistent"]) == (16, 2)
+    assert len(read_points(default)) <= len(read_points(plain))
+    unmasked = fuse(root, tmp_path / "u" / "unmasked.ply")
+    assert len(read_points(unmasked)) == len(read_points(
+        fuse(root, tmp_path / "u0" / "u0.ply", options=FusionOptions(near_occluder=0))))
 
 
 def test_thresholds_are_applied(exact, tmp_path):

@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from colmask.cli.common import add_mask_margin, add_output, add_preset
+from colmask.errors import ColmaskError
 
 
 def add_parser(subparsers) -> None:
@@ -35,8 +36,8 @@ def add_parser(subparsers) -> None:
     parser.add_argument(
         "--near-occluder", type=float, metavar="PX",
         help="points fused from within PX (at a 640 px longest side, scaled) of an occluder "
-        "need --near-occluder-consistent sources (default 0 = off: fewer floaters, less "
-        "completeness; docs/dense.md)",
+        "of --masks need --near-occluder-consistent sources (default 16; 0 = off: more "
+        "completeness near occluders, more floaters; docs/dense.md)",
     )
     parser.add_argument("--near-occluder-consistent", type=int, help="default 2")
     parser.add_argument(
@@ -57,6 +58,8 @@ def run(args: argparse.Namespace) -> int:
 
     from colmask.dense.fusion import PRESETS, fuse
 
+    if args.near_occluder and args.masks is None:
+        raise ColmaskError("--near-occluder needs --masks: it measures from their occluders")
     changes = {
         "max_reproj_error": args.max_reproj_error,
         "max_depth_error": args.max_depth_error,

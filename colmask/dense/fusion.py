@@ -55,9 +55,10 @@ class FusionOptions:
     num_sources: int = 10  # best-ranked views each reference is checked against
     input_type: str = "geometric"  # which maps to fuse (COLMAP: photometric / geometric)
     map_cache: int = 16  # source maps kept in memory (bounded)
-    # px at a 640 px longest side: a point fused from this close to an occluder needs
-    # near_occluder_consistent sources (0 = off; docs/dense.md, "Mask margin")
-    near_occluder: float = 0.0
+    # px at a 640 px longest side: a point fused from this close to an occluder of the masks
+    # needs near_occluder_consistent sources (0 = off; without masks there is no band;
+    # docs/dense.md, "Near an occluder, more support")
+    near_occluder: float = 16.0
     near_occluder_consistent: int = 2
     # point and normal: the mean over the reference and its supporting sources (ACMM);
     # False: the reference pixel's own (APD-MVS, the paper's)
@@ -158,8 +159,6 @@ def fuse(
         if o.near_occluder < 0 or o.near_occluder_consistent < 1:
             raise ColmaskError("--near-occluder needs 0 or more px and "
                                "--near-occluder-consistent 1 or more views")
-        if o.near_occluder > 0 and masks_dir is None:
-            raise ColmaskError("--near-occluder needs --masks: it measures from their occluders")
         masks = DenseMasks(ws, masks_dir, margin) if masks_dir is not None else None
         have = [v for v in ws.views if depth_map_path(workspace, v.name, o.input_type).is_file()]
         missing = [v.name for v in ws.views if v not in have]
