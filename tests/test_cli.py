@@ -32,6 +32,8 @@ def test_help(command):
     )
     assert result.returncode == 0, result.stderr
     assert f"usage: colmask {' '.join(command)}" in result.stdout
+    # an option whose default is the preset's says so in words, not "(default: None)"
+    assert "default: None" not in " ".join(result.stdout.split())
 
 
 def test_top_level_help_and_version():

@@ -7,6 +7,17 @@ import importlib
 from pathlib import Path
 
 
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Adds each option's default to its help, unless the help already says it or the
+    default is None (the preset's value, or none, which the help says in words)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if action.default is None or "default" in text:
+            return text
+        return super()._get_help_string(action)
+
+
 def add_commands(subparsers, modules: tuple[str, ...]) -> None:
     """Import each ``colmask.cli.<module>`` and let it add its subcommand."""
     for name in modules:

@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from colmask.cli.common import add_json
+from colmask.cli.common import HelpFormatter, add_json
 
 
 def add_parser(subparsers) -> None:
@@ -22,7 +22,7 @@ def add_parser(subparsers) -> None:
         "true surface; with --masks (ground-truth masks), the points fused from masked "
         "pixels and those of them off the surface, read from the reference pixels colmask "
         "fuse writes beside the cloud (CLOUD.ref.npz). Definitions: colmask.evaluation.dense.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     parser.add_argument("cloud", type=Path, help="fused point cloud (PLY)")
     parser.add_argument("gt", type=Path, help="ground-truth surface sample, e.g. gt/scene.ply")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from colmask.cli.common import add_json
+from colmask.cli.common import HelpFormatter, add_json
 
 
 def add_parser(subparsers) -> None:
@@ -16,7 +16,7 @@ def add_parser(subparsers) -> None:
         "class: per-image means mIoU, mDice, mPrecision, mRecall; micro_IoU from pooled "
         "counts; pixel_accuracy. Definitions, empty-mask cases included: "
         "colmask.evaluation.masks.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     parser.add_argument("pred", type=Path, help="folder of predicted masks")
     parser.add_argument("gt", type=Path, help="folder of ground-truth masks (every one is scored)")

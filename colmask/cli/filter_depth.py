@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from colmask.cli.common import add_output
+from colmask.cli.common import HelpFormatter, add_output
 from colmask.mask_files import FORMATS
 
 
@@ -18,7 +18,7 @@ def add_parser(subparsers) -> None:
         "OpenMVS: OUT/masks/<basename>.mask.png for DensifyPointCloud --mask-path OUT/masks "
         "--ignore-mask-label 0 --geometric-iters 0). Masks: undistorted frame, COLMAP naming, "
         "0 = invalid.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     parser.add_argument(
         "dense", type=Path,

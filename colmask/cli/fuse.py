@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from colmask.cli.common import add_mask_margin, add_output, add_preset
+from colmask.cli.common import HelpFormatter, add_mask_margin, add_output, add_preset
 from colmask.errors import ColmaskError
 
 
@@ -19,7 +19,7 @@ def add_parser(subparsers) -> None:
         "source view supports a point only through a mask-valid pixel and when reprojection, "
         "relative depth and normal angle agree; APD-MVS's dynamic-consistency test on top. "
         "Writes fuse_report.json beside the PLY.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     parser.add_argument("dense", type=Path, help="workspace with stereo/depth_maps, normal_maps")
     add_output(parser, help="output PLY")

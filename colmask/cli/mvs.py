@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from colmask.cli.common import add_mask_margin, add_overwrite, add_preset
+from colmask.cli.common import HelpFormatter, add_mask_margin, add_overwrite, add_preset
 
 
 def add_parser(subparsers) -> None:
@@ -19,7 +19,7 @@ def add_parser(subparsers) -> None:
         "and normal_maps/ in COLMAP's format, with DENSE/mvs_report.json. With --masks, "
         "mask-invalid pixels get no depth and mask-invalid projections do not count. Images "
         "whose maps are complete are skipped on a rerun unless --overwrite.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     parser.add_argument("dense", type=Path, help="undistorted workspace (images/, sparse/)")
     parser.add_argument(
