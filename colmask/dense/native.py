@@ -291,6 +291,7 @@ def cost(views: SourceViews, K_r, K_inv, rays, idx, row: int, depth, normal, win
             list(pool.map(part, range(threads)))
     return out
 
+
 class Regions:
     """ACMM's candidate regions (lists of (dx, dy) offsets) as ``propagate`` takes them."""
 

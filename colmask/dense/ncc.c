@@ -1,14 +1,14 @@
 /* The matching cost of colmask's PatchMatch (patchmatch.py), as CPU loops.
  *
  * colmask_cost computes what PatchMatch._evaluate_batch computes in PyTorch: per
- * hypothesis k, pixel n and source view, the plane (n / d times K_r^-1), its homography, the source window
- * seen through it and sampled bilinearly (grid_sample with align_corners and border
- * padding), its bilateral-weighted NCC cost against the reference window (ncc_cost), the
- * deformable support's anchor windows (Eq. 19), whether the view counts (Eq. 17), the
- * geometric term of the geometric pass, and ACMM's view-weighted aggregation over the views
- * (_aggregate). PyTorch writes every sample's coordinates and grey level to memory and
- * reads them back several times; here they stay in registers, and the loops over a block of
- * pixels vectorise (docs/dense.md, "The native kernel").
+ * hypothesis k, pixel n and source view, the plane (n / d times K_r^-1), its homography,
+ * the source window seen through it and sampled bilinearly (grid_sample with
+ * align_corners and border padding), its bilateral-weighted NCC cost against the reference
+ * window (ncc_cost), the deformable support's anchor windows (Eq. 19), whether the view
+ * counts (Eq. 17), the geometric term of the geometric pass, and ACMM's view-weighted
+ * aggregation over the views (_aggregate). PyTorch writes every sample's coordinates and
+ * grey level to memory and reads them back several times; here they stay in registers, and
+ * the loops over a block of pixels vectorise (docs/dense.md, "The native kernel").
  *
  * Built by colmask/dense/native.py with the system C compiler on first use; no Python or
  * torch headers. All arrays C-contiguous; float32 unless said:
@@ -360,8 +360,8 @@ static void view_cost(const SourceView *v, const Block *blk, int64_t n0, int64_t
     }
 }
 
-/* The reference side of the block from n0: pixels idx [N] (flat, row length wr_ref) and
- * anchors [na x N] (flat, -1 = none), their statistics gathered from the whole-image ones
+/* The reference side of the block from n0: pixels idx [N] (flat, ``row`` pixels a row) and
+ * anchors [N x na] (flat, -1 = none), their statistics gathered from the whole-image ones
  * (wt_all, wr_all [S x HW], var_all [HW]; the anchor window's likewise). */
 static void gather_block(Block *blk, int64_t n0, int64_t N, const int64_t *restrict idx,
                          const float *restrict K_inv, const float *restrict rays,
@@ -444,11 +444,10 @@ int colmask_cost(const SourceView *restrict views, int64_t V, const float *restr
     /* block by block, every view and hypothesis: the block's reference side stays in the
      * cache meanwhile */
     const int64_t KN = K * N;
-    const uint8_t *front = scratch_ok + V * KN;
+    uint8_t *front = scratch_ok + V * KN; /* whether each plane faces the camera */
     for (int64_t n0 = 0; n0 < N; n0 += BLOCK) {
-        gather_block(&blk, n0, N, idx, K_inv, rays, depth, normal, K, scratch_ok + V * KN, row,
-                     HW, S, wt_all, wr_all, var_all, na, anchors, Sa, awt_all, awr_all,
-                     avar_all);
+        gather_block(&blk, n0, N, idx, K_inv, rays, depth, normal, K, front, row, HW, S,
+                     wt_all, wr_all, var_all, na, anchors, Sa, awt_all, awr_all, avar_all);
         for (int64_t v = 0; v < V; ++v)
             view_cost(views + v, &blk, n0, N, K_r, gw, gmax, K, off, S, na, aoff, Sa, lam, exact,
                       scratch + v * KN, scratch_ok + v * KN);
