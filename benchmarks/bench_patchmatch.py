@@ -5,6 +5,8 @@
     python benchmarks/bench_patchmatch.py -o /tmp/bench_pm --preset fast --compile
     python benchmarks/bench_patchmatch.py -o /tmp/bench_pm --preset paper --repeat 1 --seed 1
     python benchmarks/bench_patchmatch.py -o /tmp/bench_pm --preset paper --kernel torch
+    python benchmarks/bench_patchmatch.py -o /tmp/bench_pm --preset paper --frames 4 \
+        --size 1882x1056 --view 1 --repeat 0
 
 The sequence is crane-easy's whole trajectory in ``--frames`` frames, as in
 ``bench_mvs.py --frames 12``, with its undistorted workspace built from the true
@@ -13,7 +15,8 @@ GT masks. The geometric pass reads the sources' GT depth as their photometric
 maps: the work done is the same, only the consistency values differ. One
 untimed run warms up (and, with ``--compile``, compiles); then the best of
 ``--repeat`` timed runs is printed with its CPU time. Accuracy is the share of
-valid pixels within 1 % of ``gt/depth``. ``PYTHONPATH=<checkout of another commit>``
+valid pixels within 1 % of ``gt/depth``; the process's peak RSS is printed too (one
+reference, both passes, the frame cache). ``PYTHONPATH=<checkout of another commit>``
 times that commit's code with the same harness.
 """
 
@@ -33,6 +36,7 @@ def main() -> int:
     parser.add_argument("-o", "--out", type=Path, required=True)
     parser.add_argument("--scene", default="crane-easy")
     parser.add_argument("--frames", type=int, default=12)
+    parser.add_argument("--size", help="WxH, default: the scene's")
     parser.add_argument("--view", type=int, default=5)
     parser.add_argument("--preset", default="fast")
     parser.add_argument("--threads", type=int, default=1)
@@ -50,16 +54,19 @@ def main() -> int:
     from colmask.dense.patchmatch import PRESETS, FrameCache, PatchMatch
     from colmask.dense.views import ViewSelectionOptions, depth_range, rank_sources
     from colmask.dense.workspace import read_workspace
+    from colmask.report import peak_rss_mib
     from colmask.synth import generate
 
     sys.path.insert(0, str(Path(__file__).parent))
     from bench_mvs import workspace
 
     torch.set_num_threads(args.threads)
-    seq = args.out / f"{args.scene}-{args.frames}" / "sequence"
+    tag = f"{args.scene}-{args.frames}" + (f"-{args.size}" if args.size else "")
+    size = tuple(int(v) for v in args.size.split("x")) if args.size else None
+    seq = args.out / tag / "sequence"
     if not (seq / "gt" / "meta.json").is_file():
-        generate(seq, preset=args.scene, seed=0, frames=args.frames, overwrite=True)
-    ws_dir = workspace(seq, args.out / f"{args.scene}-{args.frames}" / "workspace")
+        generate(seq, preset=args.scene, seed=0, frames=args.frames, size=size, overwrite=True)
+    ws_dir = workspace(seq, args.out / tag / "workspace")
     options = PRESETS[args.preset]
     if args.compile:  # only named when asked: the script also times older commits
         options = replace(options, compile=True)
@@ -107,7 +114,8 @@ def main() -> int:
           f"compile={args.compile} kernel={pm.native and 'native' or 'torch'}: "
           f"{best[0]:.2f} s wall, {best[1]:.2f} CPU-s per image "
           f"(best of {args.repeat}; first run {warm:.1f} s); valid {ok.mean():.3f}, "
-          f"within 1 % of GT {within.sum() / max((truth > 0).sum(), 1):.3f}")
+          f"within 1 % of GT {within.sum() / max((truth > 0).sum(), 1):.3f}; "
+          f"peak RSS {peak_rss_mib():.0f} MiB")
     return 0
 
 
