@@ -73,8 +73,10 @@ def undistort_masks(
     for path, what in ((dense / "sparse", "undistorted model"), (distorted_model, "model")):
         if not (path / "cameras.bin").is_file() and not (path / "cameras.txt").is_file():
             raise ColmaskError(f"{what} not found: {path} (no cameras.bin / cameras.txt)")
-    target = pycolmap.Reconstruction(str(dense / "sparse"))
-    source = pycolmap.Reconstruction(str(distorted_model))
+    from colmask.sparse import read_model  # sparse imports this module
+
+    target = read_model(dense / "sparse")
+    source = read_model(distorted_model)
     names = sorted(image.name for image in target.images.values())
     paths = find_masks(masks, names)
     out = prepare_output(out, overwrite=overwrite, inputs=[masks])

@@ -122,7 +122,7 @@ def find_model(root: Path) -> Path:
 
 def read_workspace(root: str | Path) -> Workspace:
     """Read ``root/sparse`` and check ``root/images``; raises naming what is missing."""
-    import pycolmap
+    from colmask.sparse import read_model  # sparse imports the dense stage's undistortion
 
     root = Path(root)
     if not root.is_dir():
@@ -130,10 +130,7 @@ def read_workspace(root: str | Path) -> Workspace:
     if not (root / "images").is_dir():
         raise ColmaskError(f"workspace {root} has no images/ folder")
     model_dir = find_model(root)
-    try:
-        rec = pycolmap.Reconstruction(str(model_dir))
-    except Exception as exc:  # pycolmap raises plain RuntimeError/ValueError on bad files
-        raise ColmaskError(f"cannot read COLMAP model {model_dir}: {exc}") from exc
+    rec = read_model(model_dir)
 
     ids = (
         np.array(sorted(rec.point3D_ids()), np.int64)
