@@ -135,3 +135,100 @@ def refuse_existing_file(path: str | os.PathLike, *, overwrite: bool = False) ->
     if not os.access(path.parent if path.parent.exists() else Path.cwd(), os.W_OK):
         raise ColmaskError(f"cannot write to {path.parent}")
     return path
+
+
+# --- one process per output folder, and what an interrupted one left -------------------------
+
+LOCK_SUFFIX = ".colmask-lock"
+#: the names ``atomic_path`` gives its temporary files: ``.<name>.<8 random chars><suffix>``
+_PARTIAL = r"^\.(?P<name>.+)\.[a-z0-9_]{8}(?P<suffix>\.[^.]*)?$"
+_held: dict[Path, int] = {}  # lock files this process holds, with their nesting depth
+
+
+def lock_path(out: str | os.PathLike) -> Path:
+    """The lock of output ``out`` (a folder or a file): ``.<name>.colmask-lock`` beside it,
+    so that it never makes an empty output folder look used, nor goes with ``--overwrite``."""
+    out = Path(out).resolve()
+    return out.parent / f".{out.name}{LOCK_SUFFIX}"
+
+
+def _holder(path: Path) -> str:
+    try:
+        return path.read_text().strip() or "an unknown process"
+    except OSError:
+        return "an unknown process"
+
+
+@contextmanager
+def output_lock(out: str | os.PathLike) -> Iterator[Path]:
+    """Hold ``out``'s lock while the block runs; a second process is refused at once.
+
+    The lock is an ``flock`` on the lock file, which the kernel drops when its process
+    dies, even by SIGKILL: a lock file left by a dead process is stale and simply taken
+    over. The file says which process holds it (``pid N on HOST: command``), for the
+    refusal's message. Re-entrant within one process.
+    """
+    import fcntl
+    import socket
+    import sys
+
+    path = lock_path(out)
+    if path in _held:
+        _held[path] += 1
+        try:
+            yield path
+        finally:
+            _held[path] -= 1
+        return
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ColmaskError(f"cannot write to {path.parent}: {exc.strerror or exc}") from exc
+    while True:
+        try:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as exc:
+            raise ColmaskError(f"cannot create the lock {path}: {exc.strerror or exc}") from exc
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(fd)
+            raise ColmaskError(
+                f"{Path(out)} is in use by colmask {_holder(path)}; wait for it to end or "
+                f"stop it (lock {path})"
+            ) from None
+        try:  # the holder before us may have removed the file between our open and flock
+            same = os.stat(path).st_ino == os.fstat(fd).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        os.close(fd)
+    command = " ".join(Path(sys.argv[0]).name.split() + sys.argv[1:])[:200]
+    os.ftruncate(fd, 0)
+    os.write(fd, f"pid {os.getpid()} on {socket.gethostname()}: {command}\n".encode())
+    _held[path] = 1
+    try:
+        yield path
+    finally:
+        del _held[path]
+        path.unlink(missing_ok=True)  # while still locked: a waiting opener retries
+        os.close(fd)
+
+
+def remove_partial_files(out: str | os.PathLike) -> list[Path]:
+    """Delete the temporary files that writes cut short by a killed process left in the
+    folder ``out`` (``atomic_path``'s names); returns them. Call it only on a folder that a
+    colmask stage owns, before resuming it."""
+    import re
+
+    removed = []
+    for path in sorted(Path(out).rglob(".*")):
+        match = re.match(_PARTIAL, path.name)
+        if not (match and path.is_file() and not path.name.endswith(LOCK_SUFFIX)):
+            continue
+        if (match["suffix"] or "") != Path(match["name"]).suffix:
+            continue
+        path.unlink(missing_ok=True)
+        removed.append(path)
+    return removed
