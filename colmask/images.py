@@ -113,7 +113,8 @@ def list_images(root: str | Path, *, allow_mixed_sizes: bool = False) -> ImageSe
 
     Non-image files are skipped with a :class:`SkippedFileWarning`; an image
     file whose header cannot be read is an error naming it, as is an empty
-    folder or, unless ``allow_mixed_sizes``, images of different sizes.
+    folder or, unless ``allow_mixed_sizes`` (for readers that take each image on its own,
+    such as ``export-yolo``), images of different sizes.
     """
     root = Path(root)
     if not root.is_dir():
@@ -142,6 +143,6 @@ def list_images(root: str | Path, *, allow_mixed_sizes: bool = False) -> ImageSe
         raise ColmaskError(
             f"images in {root} have mixed sizes: {names[0]} is {first[0]}x{first[1]}, "
             f"{odd} is {sizes[names.index(odd)][0]}x{sizes[names.index(odd)][1]} "
-            "(pass --allow-mixed-sizes to accept)"
+            "(one sequence, one camera size: resize the images or split the folder)"
         )
     return ImageSequence(root, tuple(names), tuple(sizes))

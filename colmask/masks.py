@@ -29,6 +29,21 @@ REPORT = "masks_report.json"
 PROMPTS = "prompts.json"
 
 
+def segmenter_accepts(name: str) -> set[str] | None:
+    """The options registered segmenter ``name`` takes; None when it takes any (``**options``)."""
+    cls = plugins.get("segmenter", name)
+    params = inspect.signature(cls.__init__).parameters
+    open_ended = cls.__init__ is not Segmenter.__init__ and any(
+        p.kind is p.VAR_KEYWORD for p in params.values()
+    )
+    if open_ended:
+        return None
+    return {
+        n for n, p in params.items()
+        if n != "self" and p.kind not in (p.VAR_KEYWORD, p.VAR_POSITIONAL)
+    }
+
+
 def make_segmenter(name: str, options: dict[str, Any] | None = None, preset: str | None = None):
     """Instantiate a registered segmenter; bad options name the ones it takes."""
     cls = plugins.get("segmenter", name)
@@ -68,13 +83,16 @@ def generate(
     preset: str = "paper",
     fmt: str = "colmap",
     overwrite: bool = False,
-    allow_mixed_sizes: bool = False,
     border_threshold: int = postprocess.BORDER_THRESHOLD,
 ) -> Path:
-    """Write a validity mask for every image of ``images`` into ``out``; returns ``out``."""
+    """Write a validity mask for every image of ``images`` into ``out``; returns ``out``.
+
+    The images share one size: the border mask and ``camera_mask.png`` are the sequence's,
+    as COLMAP's ``camera_mask_path`` is (mixed sizes are refused by ``list_images``).
+    """
     timer = StageTimer()
-    sequence = list_images(images, allow_mixed_sizes=allow_mixed_sizes)
-    width, height = sequence.size  # one border mask for the sequence needs one size
+    sequence = list_images(images)
+    width, height = sequence.size
     if fmt == "openmvs":
         check_openmvs_names(sequence.names)
     else:

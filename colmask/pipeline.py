@@ -9,9 +9,15 @@
     WORK/run_report.json per-stage times and resources (the paper's Table 7 columns)
     WORK/report.md       tables and figures (WORK/figures/)
 
-Each stage is skipped when its report says it finished, so an interrupted
-run resumes where it stopped. ``sparse_masks`` / ``dense_masks`` switch the
-masks off per stage: the paper's Table 5 ablation.
+Every option of the run is checked before any work (:func:`check_options`).
+``WORK/.run_state.json`` records, per stage, the options its outputs depend on
+(its own and those of the stages it reads) and whether it finished. A rerun
+reuses a finished stage with the same record and resumes an unfinished one; a
+stage recorded with other options is redone when it is cheap (masks, fusion)
+and refused, naming the option, when redoing it would throw away hours (SfM,
+depth maps). One process at a time: ``WORK`` is locked while a run writes it
+(:func:`colmask.files.output_lock`). ``sparse_masks`` / ``dense_masks`` switch
+the masks off per stage: the paper's Table 5 ablation.
 """
 
 from __future__ import annotations
@@ -24,11 +30,21 @@ from typing import Any
 
 from colmask import masks as mask_stage
 from colmask.errors import ColmaskError
-from colmask.files import finish_output, is_incomplete, prepare_output, write_json
+from colmask.files import (
+    INCOMPLETE,
+    finish_output,
+    is_incomplete,
+    output_lock,
+    prepare_output,
+    remove_partial_files,
+    write_json,
+)
+from colmask.images import list_images
 from colmask.report import StageTimer, gpu_peak_mib, peak_rss_mib
 
 MASKS, SFM, DENSE_MASKS, CLOUD = "masks", "sfm", "dense_masks", "cloud.ply"
 RUN_REPORT = "run_report.json"
+RUN_STATE = ".run_state.json"
 #: the stages' own reports (CONTRACTS)
 SFM_REPORT, MVS_REPORT, FUSE_REPORT = "sfm_report.json", "mvs_report.json", "fuse_report.json"
 
@@ -43,7 +59,7 @@ class RunOptions:
     sfm_preset: str = "paper"  # COLMAP settings, Table A1
     mvs_preset: str = "paper"  # PatchMatch settings, Table A1 (`fast` for quick runs)
     backend: str = "patchmatch"  # MVS backend
-    device: str = "cpu"  # cpu or cuda, for the MVS backend
+    device: str = "cpu"  # cpu, cuda or cuda:N, for the MVS backend (--mvs-device)
     sparse_masks: bool = True  # feature + correspondence filtering in SfM (section 3.3)
     dense_masks: bool = True  # masked cost, anchors and fusion in MVS (section 3.4)
     mask_margin: float | None = None  # dense-stage occluder growth (None: 3, docs/dense.md)
@@ -58,6 +74,30 @@ def finished(folder: Path, report: str) -> bool:
     return (folder / report).is_file() and not is_incomplete(folder)
 
 
+#: the stages in order, and the RunOptions fields each reads itself
+STAGES = ("masks", "sfm", "depth", "fusion")
+STAGE_OPTIONS = {
+    "masks": ("segmenter", "segmenter_options", "mask_preset"),
+    "sfm": ("sfm_preset", "camera_model", "camera_params", "sparse_masks"),
+    "depth": ("backend", "mvs_preset", "dense_masks", "mask_margin"),
+    "fusion": ("fuse_dynamic", "fuse_average"),
+}
+#: stages whose outputs take hours on a real sequence: other options are refused, not redone
+COSTLY = ("sfm", "depth")
+#: how the command line sets each recorded option, for the messages
+FLAGS = {
+    "images": "IMAGES", "segmenter": "--segmenter",
+    "segmenter_options": "--masks-from/--device/--checkpoint/--option",
+    "mask_preset": "--preset", "sfm_preset": "--sfm-preset", "camera_model": "--camera-model",
+    "camera_params": "--camera-params", "sparse_masks": "--no-sparse-masks",
+    "backend": "--backend", "mvs_preset": "--mvs-preset", "dense_masks": "--no-dense-masks",
+    "mask_margin": "--mask-margin", "fuse_dynamic": "--no-dynamic",
+    "fuse_average": "--average", "device": "--mvs-device",
+}
+#: options that change how fast a stage runs, not what it writes (within float rounding)
+SPEED_ONLY = ("device",)
+
+
 def _read_json(path: Path) -> dict:
     return json.loads(path.read_text()) if path.is_file() else {}
 
@@ -67,10 +107,91 @@ def _as_json(obj: Any) -> Any:
     return json.loads(json.dumps(obj, default=str))
 
 
+def stage_options(options: RunOptions, images: Path, stage: str) -> dict[str, Any]:
+    """What ``stage``'s outputs depend on: its own options, those of the stages it reads
+    (masks only where that stage uses them) and the image folder; JSON values."""
+    own = {name: getattr(options, name) for name in STAGE_OPTIONS[stage]}
+    if "segmenter_options" in own:  # a None value is no option at all (make_segmenter)
+        own["segmenter_options"] = {  # a folder given relative to the cwd is the same folder
+            k: str(Path(v).resolve()) if isinstance(v, Path) else v
+            for k, v in (options.segmenter_options or {}).items() if v is not None
+        }
+    if stage in ("masks", "sfm"):
+        own["images"] = str(images.resolve())
+    upstream = {
+        "masks": [],
+        "sfm": ["masks"] if options.sparse_masks else [],
+        "depth": ["sfm"] + (["masks"] if options.dense_masks else []),
+        "fusion": ["depth"],
+    }[stage]
+    for before in upstream:
+        own.update(stage_options(options, images, before))
+    return _as_json(dict(sorted(own.items())))
+
+
+def _changes(recorded: dict[str, Any], wanted: dict[str, Any]) -> str:
+    """``--flag old -> new`` for each option that differs, for a one-line message."""
+    keys = sorted(set(recorded) | set(wanted), key=list(FLAGS).index)
+    return ", ".join(
+        f"{FLAGS[k]} {recorded.get(k)!r} -> {wanted.get(k)!r}"
+        for k in keys if recorded.get(k) != wanted.get(k)
+    )
+
+
 def _folder_gib(path: Path) -> float:
     if path.is_file():
         return path.stat().st_size / 2**30
     return sum(p.stat().st_size for p in path.rglob("*") if p.is_file()) / 2**30
+
+
+def check_options(images: str | Path, options: RunOptions) -> None:
+    """Every preset, backend, segmenter and option of the run, before any work: each stage
+    would check its own only when it starts, after hours of the stages before it."""
+    from colmask import dense, sparse
+
+    images = Path(images)
+    list_images(images)  # exists, holds images of one size
+    seg_options = {k: v for k, v in (options.segmenter_options or {}).items() if v is not None}
+    accepted = mask_stage.segmenter_accepts(options.segmenter)
+    if "device" in seg_options and accepted is not None and "device" not in accepted:
+        raise ColmaskError(
+            f"segmenter {options.segmenter!r} runs no model: --device is for segmenters that "
+            "do; the MVS stage's device is --mvs-device"
+        )
+    mask_stage.make_segmenter(options.segmenter, seg_options, options.mask_preset)
+    if options.sfm_preset not in sparse.PRESETS:
+        raise ColmaskError(
+            f"unknown --sfm-preset {options.sfm_preset!r}; valid: {', '.join(sparse.PRESETS)}"
+        )
+    model = options.camera_model or sparse.PRESETS[options.sfm_preset].camera_model
+    if options.camera_params:
+        sparse.parse_camera_params(model, options.camera_params)
+    elif model not in sparse.pycolmap.CameraModelId.__members__:
+        sparse.parse_camera_params(model, "1")  # raises naming the valid models
+    if options.mask_margin is not None and options.mask_margin < 0:
+        raise ColmaskError(f"--mask-margin needs 0 or more px, got {options.mask_margin}")
+    dense.make_backend(options.backend, preset=options.mvs_preset, device=options.device,
+                       mask_margin=options.mask_margin)
+
+
+def _plan(work: Path, images: Path, options: RunOptions, state: dict) -> list[str]:
+    """The stages recorded with other options than this run's, to be redone from scratch;
+    raises for a costly one (see COSTLY), naming the options."""
+    stale = []
+    for stage in STAGES:
+        record = state["stages"].get(stage)
+        wanted = stage_options(options, images, stage)
+        if record is None or record["options"] == wanted:
+            continue
+        if stage in COSTLY:
+            held = "a finished" if record["finished"] else "an interrupted"
+            raise ColmaskError(
+                f"{work} holds {held} {stage} stage made with other options "
+                f"({_changes(record['options'], wanted)}); redoing it would discard hours of "
+                "work: rerun with the recorded options to resume, or pass --overwrite"
+            )
+        stale.append(stage)
+    return stale
 
 
 def run(
@@ -80,58 +201,118 @@ def run(
     *,
     overwrite: bool = False,
 ) -> Path:
-    """Masks, mask-constrained SfM, masked MVS and mask-consistent fusion; returns ``work``."""
+    """Masks, mask-constrained SfM, masked MVS and mask-consistent fusion; returns ``work``.
+
+    ``overwrite`` starts again: a finished or an interrupted ``work`` is emptied first.
+    """
+    options = options or RunOptions()
+    images, work = Path(images), Path(work)
+    check_options(images, options)
+    with output_lock(work):
+        return _run_locked(images, work, options, overwrite)
+
+
+def _run_locked(images: Path, work: Path, options: RunOptions, overwrite: bool) -> Path:
     from colmask import dense, sparse
     from colmask.dense.fusion import FusionOptions, fuse
     from colmask.undistort import undistort_masks
 
-    options = options or RunOptions()
-    images, work = Path(images), Path(work)
     previous = _read_json(work / RUN_REPORT)
     if previous and not overwrite and not is_incomplete(work):
         # a run written before an option existed ran with its default
         recorded = {**_as_json(vars(RunOptions())), **previous.get("options", {})}
-        if recorded == _as_json(vars(options)):
+        wanted = _as_json(vars(options))
+        for name in SPEED_ONLY:
+            recorded.pop(name, None)
+            wanted.pop(name, None)
+        if recorded == wanted:
             return work  # the same run, already complete: nothing to redo
-        raise ColmaskError(f"{work} holds a finished run with other options; pass --overwrite")
+        raise ColmaskError(
+            f"{work} holds a finished run with other options ({_changes(recorded, wanted)}); "
+            "pass --overwrite"
+        )
+    interrupted = is_incomplete(work)
     work = prepare_output(work, overwrite=overwrite, inputs=[images])
+    if overwrite and interrupted:  # start again, not resume (as colmask sfm does)
+        for child in work.iterdir():
+            if child.is_dir():
+                shutil.rmtree(child)
+            elif child.name != INCOMPLETE:
+                child.unlink()
+    remove_partial_files(work)  # what a killed process was writing
+    state = _read_json(work / RUN_STATE) or {"stages": {}}
+    stale = _plan(work, images, options, state)
     timer = StageTimer()
     masks_dir, sfm_dir = work / MASKS, work / SFM
+    workspace = sfm_dir / "dense"
+    cloud = work / CLOUD
+
+    def start(stage: str) -> bool:
+        """Whether ``stage`` has work to do; if so, its record says what it runs with."""
+        record = state["stages"].get(stage)
+        if record is not None and record["finished"] and stage not in stale:
+            return False
+        if record is None and stage not in stale and {
+            # a folder from before the records: a stage whose report exists is kept
+            "masks": finished(masks_dir, mask_stage.REPORT),
+            "sfm": finished(sfm_dir, SFM_REPORT),
+            "depth": finished(workspace, MVS_REPORT),
+            "fusion": cloud.is_file() and (work / FUSE_REPORT).is_file(),
+        }[stage]:
+            return False
+        state["stages"][stage] = {
+            "options": stage_options(options, images, stage), "finished": False
+        }
+        write_json(work / RUN_STATE, state)
+        return True
+
+    def done(stage: str) -> None:
+        state["stages"][stage]["finished"] = True
+        write_json(work / RUN_STATE, state)
 
     with timer("frontend"):
-        if not finished(masks_dir, mask_stage.REPORT):
-            mask_stage.generate(
-                images, masks_dir, segmenter=options.segmenter,
-                segmenter_options=options.segmenter_options, preset=options.mask_preset,
-            )
+        if start("masks"):
+            with output_lock(masks_dir):  # also against `colmask masks` on WORK/masks
+                if "masks" in stale:
+                    shutil.rmtree(masks_dir, ignore_errors=True)
+                mask_stage.generate(
+                    images, masks_dir, segmenter=options.segmenter,
+                    segmenter_options=options.segmenter_options, preset=options.mask_preset,
+                )
+            done("masks")
     with timer("sfm"):
-        if not finished(sfm_dir, SFM_REPORT):
-            sparse.reconstruct(
-                images, sfm_dir, masks_dir if options.sparse_masks else None,
-                preset=options.sfm_preset, camera_model=options.camera_model,
-                camera_params=options.camera_params,
-            )
-    workspace = sfm_dir / "dense"
-    dense_masks = None
-    if options.dense_masks:
-        dense_masks = workspace / "masks"
-        if not options.sparse_masks:  # SfM ran unmasked, so it undistorted no masks
-            dense_masks = work / DENSE_MASKS
-            if not dense_masks.is_dir() or is_incomplete(dense_masks):
+        if start("sfm"):
+            with output_lock(sfm_dir):
+                sparse.reconstruct(
+                    images, sfm_dir, masks_dir if options.sparse_masks else None,
+                    preset=options.sfm_preset, camera_model=options.camera_model,
+                    camera_params=options.camera_params,
+                )
+            done("sfm")
+    with timer("depth"):
+        dense_masks = None
+        if options.dense_masks:
+            dense_masks = workspace / "masks"
+            if not options.sparse_masks:  # SfM ran unmasked, so it undistorted no masks
+                dense_masks = work / DENSE_MASKS
+        if start("depth"):
+            undistorted = dense_masks is not None and dense_masks.parent == work
+            if undistorted and (not dense_masks.is_dir() or is_incomplete(dense_masks)):
                 shutil.rmtree(dense_masks, ignore_errors=True)
                 undistort_masks(workspace, masks_dir, sfm_dir / "sparse" / "0", out=dense_masks)
-    with timer("depth"):
-        if not finished(workspace, MVS_REPORT):
-            dense.run(
-                workspace, dense_masks, backend=options.backend, preset=options.mvs_preset,
-                device=options.device, mask_margin=options.mask_margin,
-            )
+            with output_lock(workspace):
+                dense.run(
+                    workspace, dense_masks, backend=options.backend, preset=options.mvs_preset,
+                    device=options.device, mask_margin=options.mask_margin,
+                )
+            done("depth")
     with timer("fusion"):
-        cloud = work / CLOUD
-        if not cloud.is_file():
+        if start("fusion"):
             fusion = FusionOptions(dynamic=options.fuse_dynamic, average=options.fuse_average)
-            fuse(workspace, cloud, masks_dir=dense_masks, options=fusion,
-                 mask_margin=options.mask_margin)
+            with output_lock(cloud):
+                fuse(workspace, cloud, masks_dir=dense_masks, options=fusion,
+                     mask_margin=options.mask_margin, overwrite=True)
+            done("fusion")
 
     write_run_report(work, images, options, timer)
     finish_output(work)

@@ -77,9 +77,6 @@ def add_parser(subparsers) -> None:
         help="colmap: <image name>.png (default); openmvs: <basename>.mask.png, label 0 = ignore",
     )
     parser.add_argument(
-        "--allow-mixed-sizes", action="store_true", help="accept images of different sizes"
-    )
-    parser.add_argument(
         "--border-threshold", type=int, default=10,
         help="border pixels have max(R,G,B) <= this in every frame (default: 10, Table A1)",
     )
@@ -87,12 +84,14 @@ def add_parser(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from colmask.files import output_lock
     from colmask.masks import generate
 
-    out = generate(
-        args.images, args.out, segmenter=args.segmenter, segmenter_options=segmenter_options(args),
-        preset=args.preset, fmt=args.format, overwrite=args.overwrite,
-        allow_mixed_sizes=args.allow_mixed_sizes, border_threshold=args.border_threshold,
-    )
+    with output_lock(args.out):
+        out = generate(
+            args.images, args.out, segmenter=args.segmenter,
+            segmenter_options=segmenter_options(args), preset=args.preset, fmt=args.format,
+            overwrite=args.overwrite, border_threshold=args.border_threshold,
+        )
     print(out)
     return 0

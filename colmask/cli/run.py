@@ -16,6 +16,11 @@ def add_run_args(parser: argparse.ArgumentParser) -> None:
         "--mvs-preset", default="paper", help="PatchMatch settings: paper (Table A1) or fast"
     )
     parser.add_argument("--backend", default="patchmatch", help="MVS backend (default: patchmatch)")
+    parser.add_argument(
+        "--mvs-device", default="cpu",
+        help="cpu, cuda or cuda:N, for the MVS backend (default: cpu; --device is the "
+        "segmenter's)",
+    )
     parser.add_argument("--camera-model", help="COLMAP camera model, e.g. PINHOLE")
     parser.add_argument("--camera-params", help="known intrinsics, e.g. fx,fy,cx,cy")
     add_mask_margin(parser)
@@ -33,7 +38,10 @@ def add_parser(subparsers) -> None:
     parser = subparsers.add_parser(
         "run", help="the whole job: masks, masked SfM, masked MVS, fusion, report",
         description="Masks, mask-constrained SfM, masked PatchMatch MVS and mask-consistent "
-        "fusion, with WORK/report.md. Rerunning resumes after the last finished stage.",
+        "fusion, with WORK/report.md. Every option is checked before any work. Rerunning "
+        "resumes after the last finished stage; a stage recorded with other options is redone "
+        "where that is cheap (masks, fusion) and refused where it would throw away hours "
+        "(SfM, depth maps). One process per WORK at a time.",
     )
     parser.add_argument("images", type=Path, help="image folder (name order = temporal order)")
     add_output(parser, help="work folder")
@@ -51,7 +59,7 @@ def run_options(args: argparse.Namespace, **overrides):
     settings = dict(
         segmenter=args.segmenter, segmenter_options=segmenter_options(args),
         mask_preset=args.preset, sfm_preset=args.sfm_preset, mvs_preset=args.mvs_preset,
-        backend=args.backend, device=args.device or "cpu", camera_model=args.camera_model,
+        backend=args.backend, device=args.mvs_device, camera_model=args.camera_model,
         camera_params=args.camera_params, mask_margin=args.mask_margin,
         fuse_dynamic=args.fuse_dynamic, fuse_average=args.fuse_average,
     )

@@ -41,31 +41,45 @@ def run(
     the preset's; 0 = the planes' own normals); ``kernel`` its matching cost's implementation
     (``auto``, ``native`` or ``torch``; default ``auto``: native on the CPU where it builds).
     """
+    instance = make_backend(
+        backend, preset=preset, device=device, overwrite=overwrite, depth_range=depth_range,
+        threads=threads, jobs=jobs, compile=compile, seed=seed, mask_margin=mask_margin,
+        normal_smoothing=normal_smoothing, kernel=kernel,
+    )
+    return instance.run(Path(workspace), None if masks_dir is None else Path(masks_dir))
+
+
+def make_backend(
+    backend: str = "patchmatch",
+    *,
+    preset: str = "paper",
+    device: str = "cpu",
+    overwrite: bool = False,
+    depth_range: tuple[float, float] | None = None,
+    threads: int | None = None,
+    jobs: int | None = None,
+    compile: bool = False,
+    seed: int | None = None,
+    mask_margin: float | None = None,
+    normal_smoothing: int | None = None,
+    kernel: str | None = None,
+):
+    """The registered MVS backend ``backend`` with these options (see :func:`run`), which it
+    checks here, before any work; options left at None are the backend's own defaults."""
     from colmask import plugins
 
     cls = plugins.get("mvs_backend", backend)
     options = {"preset": preset, "device": device, "overwrite": overwrite}
-    if depth_range is not None:
-        options["depth_range"] = tuple(depth_range)
-    if threads is not None:
-        options["threads"] = threads
-    if jobs is not None:
-        options["jobs"] = jobs
-    if compile:
-        options["compile"] = True
-    if seed is not None:
-        options["seed"] = seed
-    if mask_margin is not None:
-        options["mask_margin"] = mask_margin
-    if normal_smoothing is not None:
-        options["normal_smoothing"] = normal_smoothing
-    if kernel is not None:
-        options["kernel"] = kernel
+    given = {
+        "depth_range": None if depth_range is None else tuple(depth_range),
+        "threads": threads, "jobs": jobs, "compile": True if compile else None, "seed": seed,
+        "mask_margin": mask_margin, "normal_smoothing": normal_smoothing, "kernel": kernel,
+    }
+    options.update({k: v for k, v in given.items() if v is not None})
     try:
-        instance = cls(**options)
+        return cls(**options)
     except TypeError as exc:
         raise ColmaskError(f"MVS backend {backend!r} does not take these options: {exc}") from exc
-    return instance.run(Path(workspace), None if masks_dir is None else Path(masks_dir))
 
 
-__all__ = ["run"]
+__all__ = ["make_backend", "run"]
