@@ -57,6 +57,7 @@ def run(args: argparse.Namespace) -> int:
     import dataclasses
 
     from colmask.dense.fusion import PRESETS, fuse
+    from colmask.files import output_lock
 
     if args.near_occluder and args.masks is None:
         raise ColmaskError("--near-occluder needs --masks: it measures from their occluders")
@@ -74,9 +75,10 @@ def run(args: argparse.Namespace) -> int:
     options = dataclasses.replace(
         PRESETS[args.preset], **{k: v for k, v in changes.items() if v is not None}
     )
-    out = fuse(
-        args.dense, args.out, masks_dir=args.masks, options=options, overwrite=args.overwrite,
-        mask_margin=args.mask_margin,
-    )
+    with output_lock(args.out):
+        out = fuse(
+            args.dense, args.out, masks_dir=args.masks, options=options, overwrite=args.overwrite,
+            mask_margin=args.mask_margin,
+        )
     print(f"fused cloud {out}; report {Path(out).parent / 'fuse_report.json'}")
     return 0

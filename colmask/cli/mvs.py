@@ -80,23 +80,25 @@ def run(args: argparse.Namespace) -> int:
     import json
 
     from colmask.dense import run as run_mvs
+    from colmask.files import output_lock
 
-    stereo = run_mvs(
-        args.dense,
-        args.masks,
-        backend=args.backend,
-        preset=args.preset,
-        device=args.device,
-        overwrite=args.overwrite,
-        depth_range=args.depth_range,
-        threads=args.threads,
-        jobs=args.jobs,
-        compile=args.compile,
-        seed=args.seed,
-        mask_margin=args.mask_margin,
-        normal_smoothing=args.normal_smoothing,
-        kernel=args.kernel,
-    )
+    with output_lock(args.dense):
+        stereo = run_mvs(
+            args.dense,
+            args.masks,
+            backend=args.backend,
+            preset=args.preset,
+            device=args.device,
+            overwrite=args.overwrite,
+            depth_range=args.depth_range,
+            threads=args.threads,
+            jobs=args.jobs,
+            compile=args.compile,
+            seed=args.seed,
+            mask_margin=args.mask_margin,
+            normal_smoothing=args.normal_smoothing,
+            kernel=args.kernel,
+        )
     report_path = Path(args.dense) / "mvs_report.json"
     if report_path.is_file():
         report = json.loads(report_path.read_text())

@@ -41,13 +41,15 @@ def add_parser(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     import json
 
+    from colmask.files import output_lock
     from colmask.sparse import reconstruct
 
-    work = reconstruct(
-        args.images, args.out, masks=args.masks, preset=args.preset,
-        camera_model=args.camera_model, camera_params=args.camera_params,
-        overwrite=args.overwrite,
-    )
+    with output_lock(args.out):
+        work = reconstruct(
+            args.images, args.out, masks=args.masks, preset=args.preset,
+            camera_model=args.camera_model, camera_params=args.camera_params,
+            overwrite=args.overwrite,
+        )
     report = json.loads((work / "sfm_report.json").read_text())
     graph = report["two_view_graph"]
     print(f"registered {report['registered_images']}/{report['input_images']} images, "

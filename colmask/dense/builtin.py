@@ -8,7 +8,10 @@ normal maps it writes ``cost_maps/`` (aggregated NCC cost, 2 = none),
 ``confidence_maps/`` (1 - cost, clipped to [0, 1]) and ``weak_maps/``
 (1 = unreliable pixel, which fusion tests with APD's stricter threshold).
 Every file is written atomically; an image whose files all exist is skipped
-on a rerun unless ``overwrite``. On the CPU, ``jobs`` reference views are
+on a rerun unless ``overwrite``. ``DENSE/.mvs_state.json`` records what the maps
+depend on (preset, options, masks, depth range); a rerun with other settings is
+refused, naming them, instead of mixing maps of two settings (or ``overwrite``
+recomputes every image). On the CPU, ``jobs`` reference views are
 matched at once, each in its own job process on one core: per image that is
 faster than spreading one image over the cores, whose kernels are too small
 to split well, and than threads, which the GIL serialises through PatchMatch's
@@ -18,6 +21,7 @@ many small torch calls (docs/dense.md).
 from __future__ import annotations
 
 import dataclasses
+import json
 import multiprocessing
 import os
 import threading
@@ -53,6 +57,12 @@ from colmask.progress import progress
 from colmask.report import StageTimer, gpu_peak_mib, peak_rss_mib
 
 REPORT = "mvs_report.json"
+STATE = ".mvs_state.json"
+#: PatchMatchOptions fields that change the speed or memory of a run, not its maps
+SPEED_ONLY = ("compile", "kernel", "batch_elements", "source_cache")
+#: how the command line sets each recorded setting, for the messages
+FLAGS = {"preset": "--preset", "masks": "--masks", "mask_margin": "--mask-margin",
+         "depth_range": "--depth-range", "seed": "--seed", "normal_smoothing": "--normal-smoothing"}
 
 
 def map_path(workspace: Path, folder: str, name: str, kind: str) -> Path:
@@ -98,7 +108,8 @@ def _device(device: str):
 
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise ColmaskError(
-            f"--device {device} requested but torch sees no CUDA device; use --device cpu"
+            f"MVS device {device} requested (colmask mvs --device, colmask run --mvs-device) "
+            "but torch sees no CUDA device; use cpu"
         )
     if device != "cpu" and not device.startswith("cuda"):
         raise ColmaskError(f"unknown device {device!r}; valid: cpu, cuda, cuda:N")
@@ -323,6 +334,7 @@ class PatchMatchBackend(MVSBackend):
             raise ColmaskError(
                 f"--depth-range needs 0 < MIN < MAX, got {depth_range[0]} {depth_range[1]}"
             )
+        _device(device)  # an unknown or absent device fails here, before any work
         self.preset, self.options, self.device_name = preset, options, device
         self.fixed_range, self.overwrite = depth_range, overwrite
         self.mask_margin = mask_margin  # px at 640 the occluders grow by (colmask.dense.masks)
@@ -354,6 +366,34 @@ class PatchMatchBackend(MVSBackend):
             jobs = self.jobs
         return jobs, self.threads if self.threads is not None else (1 if jobs > 1 else None)
 
+    def _settings(self, o: PatchMatchOptions, masks_dir: Path | None) -> dict[str, Any]:
+        """What this run's maps depend on, as it reads back from ``STATE``."""
+        options = {k: v for k, v in dataclasses.asdict(o).items() if k not in SPEED_ONLY}
+        return json.loads(json.dumps({
+            "preset": self.preset,
+            "masks": None if masks_dir is None else str(Path(masks_dir).resolve()),
+            "mask_margin": self.mask_margin,
+            "depth_range": self.fixed_range,
+            **options,
+        }))
+
+    def _check_settings(self, workspace: Path, settings: dict[str, Any]) -> None:
+        """Refuse maps made with other settings (hours of work), naming them; else record."""
+        path = workspace / STATE
+        recorded = json.loads(path.read_text()) if path.is_file() and not self.overwrite else None
+        if recorded is not None and recorded != settings:
+            changes = ", ".join(
+                f"{FLAGS.get(k, k)} {recorded.get(k)!r} -> {settings.get(k)!r}"
+                for k in sorted(set(recorded) | set(settings), key=lambda k: k not in FLAGS)
+                if recorded.get(k) != settings.get(k)
+            )
+            raise ColmaskError(
+                f"{workspace} holds depth maps made with other settings ({changes}); rerun "
+                "with those to resume, or pass --overwrite to recompute every image"
+            )
+        if recorded is None:
+            write_json(path, settings)
+
     def run(self, workspace: Path, masks_dir: Path | None = None) -> Path:
         import torch
 
@@ -376,6 +416,7 @@ class PatchMatchBackend(MVSBackend):
             masks = None
             if masks_dir is not None:  # every image has a mask of its size, before any work
                 masks = DenseMasks(ws, masks_dir, self.mask_margin)
+        self._check_settings(workspace, self._settings(o, masks_dir))
         selection = ViewSelectionOptions(max_candidates=o.max_candidates, num_sources=o.num_sources)
         plan: dict[int, dict[str, Any]] = {}
         skipped: list[dict[str, str]] = []
