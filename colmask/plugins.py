@@ -107,13 +107,9 @@ def get_plugin_manager() -> pluggy.PluginManager:
         pm = pluggy.PluginManager("colmask")
         pm.add_hookspecs(hookspecs)
         for module_name in DEFAULT_PLUGINS:
-            try:
-                module = importlib.import_module(module_name)
-            except ModuleNotFoundError as exc:
-                # only a built-in that is absent is skipped; a failing import inside one raises
-                if exc.name is None or not module_name.startswith(exc.name):
-                    raise
-                continue
+            # a built-in is part of colmask: one that is absent is a broken install, and
+            # skipping it would leave its components unknown, their tests passing vacuously
+            module = importlib.import_module(module_name)
             pm.register(module, name=module_name)
         _load_entry_points(pm)
         _pm = pm

@@ -220,7 +220,6 @@ class Exploding(Segmenter):
 
 
 def test_one_failing_method_keeps_the_others_and_a_rerun_reuses_them(tmp_path, images, gt):
-    pytest.importorskip("colmask.dense.fusion", reason="pipeline.run needs the fusion stage")
     report = tmp_path / "report"
     base = RunOptions(sfm_preset="fast", mvs_preset="fast")
     none = compare.plan(["none"], base)[0]
@@ -508,7 +507,6 @@ def test_clouds_from_different_sfm_frames_meet_in_the_gt_frame(tmp_path, images,
 
 
 def test_dense_table_counts_floaters_against_the_no_mask_run(tmp_path, images, gt):
-    pytest.importorskip("colmask.evaluation.dense", reason="needs colmask eval dense")
     rng = np.random.default_rng(4)
     scene = np.column_stack([rng.uniform(-1, 2, (3000, 2)), np.zeros(3000)])
     hook = np.array([0.5, 0.5, -2.0]) + rng.normal(0, 0.02, (200, 3))

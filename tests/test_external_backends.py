@@ -226,7 +226,8 @@ def test_apd_then_stereo_fusion_excludes_masked_footprint(scene, tmp_path):
 
 @pytest.mark.slow
 def test_apd_then_colmask_fusion(scene, tmp_path):
-    fusion = pytest.importorskip("colmask.dense.fusion")
+    from colmask.dense import fusion
+
     fake = stand_in(tmp_path / "bin", "fake_apd.py", "APD")
     ApdMvsBackend(apd_binary=str(fake)).run(scene.workspace, scene.masks)
     ply = fusion.fuse(scene.workspace, tmp_path / "fused.ply", masks_dir=scene.masks)
