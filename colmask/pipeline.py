@@ -207,8 +207,8 @@ def run(
     """
     options = options or RunOptions()
     images, work = Path(images), Path(work)
-    check_options(images, options)
     with output_lock(work):
+        check_options(images, options)
         return _run_locked(images, work, options, overwrite)
 
 
