@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from colmask.binary_io import read_text
 from colmask.errors import ColmaskError
 from colmask.files import write_bytes, write_text
 
@@ -101,7 +102,7 @@ def format_camera(cam: ApdCamera) -> str:
 
 def read_camera(path: str | Path) -> ApdCamera:
     path = Path(path)
-    tokens = path.read_text().split()
+    tokens = read_text(path, "APD-MVS camera file").split()
     try:
         i = tokens.index("extrinsic")
         extr = np.array(tokens[i + 1 : i + 17], float).reshape(4, 4)
@@ -110,6 +111,9 @@ def read_camera(path: str | Path) -> ApdCamera:
         dmin, dint, dnum, dmax = (float(t) for t in tokens[j + 10 : j + 14])
     except (ValueError, IndexError) as exc:
         raise ColmaskError(f"malformed APD-MVS camera file {path}: {exc}") from exc
+    if not (np.isfinite(extr).all() and np.isfinite(K).all()
+            and np.isfinite([dmin, dint, dnum, dmax]).all()):
+        raise ColmaskError(f"malformed APD-MVS camera file {path}: non-finite values")
     return ApdCamera(extr, K, dmin, dmax, dint, dnum)
 
 
@@ -128,7 +132,7 @@ def format_pairs(pairs: list[list[tuple[int, float]]]) -> str:
 def read_pairs(path: str | Path) -> dict[int, list[tuple[int, float]]]:
     """``{ref id: [(source id, score), ...]}`` as written, zero scores included."""
     path = Path(path)
-    lines = [ln for ln in path.read_text().splitlines() if ln.strip()]
+    lines = [ln for ln in read_text(path, "APD-MVS pair file").splitlines() if ln.strip()]
     try:
         n = int(lines[0])
         out: dict[int, list[tuple[int, float]]] = {}
@@ -139,6 +143,8 @@ def read_pairs(path: str | Path) -> dict[int, list[tuple[int, float]]]:
             if len(tokens) != 1 + 2 * m:
                 raise ValueError(f"reference {ref}: {m} sources but {len(tokens) - 1} tokens")
             out[ref] = [(int(tokens[1 + 2 * i]), float(tokens[2 + 2 * i])) for i in range(m)]
+            if not all(np.isfinite(score) for _, score in out[ref]):
+                raise ValueError(f"reference {ref}: non-finite score")
     except (ValueError, IndexError) as exc:
         raise ColmaskError(f"malformed APD-MVS pair file {path}: {exc}") from exc
     return out

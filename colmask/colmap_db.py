@@ -17,7 +17,8 @@ from __future__ import annotations
 
 import shutil
 import sqlite3
-from contextlib import closing
+from collections.abc import Iterator
+from contextlib import closing, contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -60,6 +61,8 @@ def keypoint_validity(xy: np.ndarray, valid: np.ndarray) -> np.ndarray:
     filtering here and filtering at extraction keep the same keypoints.
     """
     xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    # a non-finite or absurd coordinate lies on no pixel (and must not overflow the cast)
+    xy = np.nan_to_num(xy, nan=-1.0, posinf=-1.0, neginf=-1.0).clip(-1.0, 2.0**31)
     if valid.ndim != 2:
         raise ValueError(f"a validity map is [H x W], got shape {valid.shape}")
     cols = np.floor(xy[:, 0]).astype(np.int64)
@@ -81,6 +84,36 @@ def _connect(database: Path) -> sqlite3.Connection:
     return conn
 
 
+@contextmanager
+def _database_errors(database: Path) -> Iterator[None]:
+    """sqlite's errors on a damaged file (any query may be the first to touch a bad page)."""
+    try:
+        yield
+    except sqlite3.Error as exc:
+        raise ColmaskError(f"corrupt COLMAP database {database}: {exc}") from exc
+
+
+def _blob(data, rows, cols, dtype: str, what: str, database: Path) -> np.ndarray:
+    """A [rows x cols] array from a blob, its size checked against ``rows`` and ``cols`` first.
+
+    ``cols=None``: any width that divides the blob (descriptors are sliced as bytes).
+    """
+    itemsize = np.dtype(dtype).itemsize
+    if not isinstance(rows, int) or rows < 0 or (cols is not None and (
+            not isinstance(cols, int) or cols < 1)):
+        raise ColmaskError(f"corrupt COLMAP database {database}: {what} is {rows} x {cols}")
+    if not isinstance(data, bytes) and not (data is None and rows == 0):
+        raise ColmaskError(f"corrupt COLMAP database {database}: {what} has no data blob")
+    data = data or b""
+    width = cols if cols is not None else (len(data) // itemsize // rows if rows else 0)
+    if len(data) != rows * width * itemsize or (cols is None and rows and not width):
+        raise ColmaskError(
+            f"corrupt COLMAP database {database}: {what} is {rows} x {cols or width} "
+            f"{np.dtype(dtype).name} but its blob has {len(data)} bytes"
+        )
+    return np.frombuffer(data, dtype).reshape(rows, width)
+
+
 def _image_masks(conn: sqlite3.Connection, masks_dir: Path) -> dict[int, np.ndarray]:
     """Validity map of every image in the database, checked against its camera's size."""
     rows = conn.execute(
@@ -96,21 +129,41 @@ def _image_masks(conn: sqlite3.Connection, masks_dir: Path) -> dict[int, np.ndar
     }
 
 
-def _read_keypoints_xy(conn: sqlite3.Connection) -> dict[int, np.ndarray]:
+def _mask_of(masks: dict[int, np.ndarray], image_id, database: Path) -> np.ndarray:
+    if image_id not in masks:
+        raise ColmaskError(
+            f"corrupt COLMAP database {database}: keypoints of image {image_id}, which the "
+            "images table does not hold"
+        )
+    return masks[image_id]
+
+
+def _keypoints(image_id, n, cols, data, database: Path) -> np.ndarray:
+    """[N x 2|4|6] float32 keypoints of one ``keypoints`` row."""
+    kp = _blob(data, n, cols, "<f4", f"keypoints of image {image_id}", database)
+    if n and cols < 2:
+        raise ColmaskError(
+            f"corrupt COLMAP database {database}: keypoints of image {image_id} have {cols} "
+            "columns, need x and y"
+        )
+    return kp
+
+
+def _read_keypoints_xy(conn: sqlite3.Connection, database: Path) -> dict[int, np.ndarray]:
     out = {}
-    for image_id, n, cols, data in conn.execute("SELECT image_id, rows, cols, data FROM keypoints"):
-        kp = np.frombuffer(data, dtype=np.float32).reshape(n, cols) if n else np.zeros((0, 2))
-        out[image_id] = kp[:, :2]
+    for row in conn.execute("SELECT image_id, rows, cols, data FROM keypoints"):
+        out[row[0]] = _keypoints(*row, database)[:, :2]
     return out
 
 
-def _filter_match_rows(conn, keep_of: dict[int, np.ndarray], remap_of=None, stats=None) -> None:
+def _filter_match_rows(conn, database: Path, keep_of: dict[int, np.ndarray], remap_of=None,
+                       stats=None) -> None:
     """Drop matches with an invalid end (v_ij = 0), optionally renumbering keypoint indices."""
     updates = []
     for pair_id, n, data in conn.execute("SELECT pair_id, rows, data FROM matches").fetchall():
         if not n:
             continue
-        matches = np.frombuffer(data, dtype=np.uint32).reshape(n, 2)
+        matches = _blob(data, n, 2, "<u4", f"matches of pair {pair_id}", database)
         id1, id2 = pair_id_to_images(pair_id)
         keep1, keep2 = keep_of.get(id1), keep_of.get(id2)
         if keep1 is None or keep2 is None:
@@ -139,16 +192,16 @@ def filter_matches(database: str | Path, masks_dir: str | Path) -> MaskFilterSta
     """
     database = Path(database)
     stats = MaskFilterStats()
-    with closing(_connect(database)) as conn:
+    with closing(_connect(database)) as conn, _database_errors(database):
         masks = _image_masks(conn, Path(masks_dir))
         keep_of = {}
-        for image_id, xy in _read_keypoints_xy(conn).items():
-            keep = keypoint_validity(xy, masks[image_id])
+        for image_id, xy in _read_keypoints_xy(conn, database).items():
+            keep = keypoint_validity(xy, _mask_of(masks, image_id, database))
             keep_of[image_id] = keep
             stats.keypoints_before += len(keep)
             stats.keypoints_after += int(keep.sum())
         stats.images = len(masks)
-        _filter_match_rows(conn, keep_of, stats=stats)
+        _filter_match_rows(conn, database, keep_of, stats=stats)
         conn.commit()
     return stats
 
@@ -161,14 +214,14 @@ def remove_masked_keypoints(database: str | Path, masks_dir: str | Path) -> Mask
     """
     database = Path(database)
     stats = MaskFilterStats()
-    with closing(_connect(database)) as conn:
+    with closing(_connect(database)) as conn, _database_errors(database):
         masks = _image_masks(conn, Path(masks_dir))
         stats.images = len(masks)
         keep_of, remap_of = {}, {}
         kp_rows = conn.execute("SELECT image_id, rows, cols, data FROM keypoints").fetchall()
         for image_id, n, cols, data in progress(kp_rows, desc="masking keypoints"):
-            kp = np.frombuffer(data or b"", dtype=np.float32).reshape(n, cols)
-            keep = keypoint_validity(kp[:, :2], masks[image_id])
+            kp = _keypoints(image_id, n, cols, data, database)
+            keep = keypoint_validity(kp[:, :2], _mask_of(masks, image_id, database))
             keep_of[image_id] = keep
             # old index -> new index; masked ones are never looked up (their matches go)
             remap_of[image_id] = (np.cumsum(keep) - 1).astype(np.uint32)
@@ -184,14 +237,15 @@ def remove_masked_keypoints(database: str | Path, masks_dir: str | Path) -> Mask
             if desc is not None and desc[0]:
                 if desc[0] != n:
                     raise ColmaskError(
-                        f"image {image_id} has {n} keypoints but {desc[0]} descriptors"
+                        f"corrupt COLMAP database {database}: image {image_id} has {n} "
+                        f"keypoints but {desc[0]} descriptors"
                     )
-                raw = np.frombuffer(desc[1], dtype=np.uint8).reshape(n, -1)
+                raw = _blob(desc[1], n, None, "u1", f"descriptors of image {image_id}", database)
                 conn.execute(
                     "UPDATE descriptors SET rows = ?, data = ? WHERE image_id = ?",
                     (int(keep.sum()), np.ascontiguousarray(raw[keep]).tobytes(), image_id),
                 )
-        _filter_match_rows(conn, keep_of, remap_of=remap_of, stats=stats)
+        _filter_match_rows(conn, database, keep_of, remap_of=remap_of, stats=stats)
         conn.execute("DELETE FROM two_view_geometries")
         conn.commit()
     return stats
@@ -229,7 +283,10 @@ def apply_masks(
     refuse_existing_file(out, overwrite=overwrite)
     with atomic_path(out) as tmp:
         shutil.copyfile(database, tmp)
-        stats = remove_masked_keypoints(tmp, masks_dir)
+        try:
+            stats = remove_masked_keypoints(tmp, masks_dir)
+        except ColmaskError as exc:  # name the user's database, not the copy being edited
+            raise ColmaskError(str(exc).replace(str(tmp), str(database))) from exc
         verify(tmp, verification)
         with closing(sqlite3.connect(tmp)) as conn:
             verified = conn.execute(

@@ -18,13 +18,12 @@ stage), so a partly failed method keeps the rows it earned.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from colmask import markdown
+from colmask import binary_io, markdown
 from colmask.masks import PROMPTS
 from colmask.masks import REPORT as MASKS_REPORT
 from colmask.pipeline import MASKS, RUN_REPORT, SFM, SFM_REPORT
@@ -62,7 +61,8 @@ COLUMNS: dict[str, list[tuple[str, str]]] = {
 
 
 def read_json(path: Path) -> dict | None:
-    return json.loads(path.read_text()) if path.is_file() else None
+    """A report or ``prompts.json`` read back; None if absent, ColmaskError if corrupt."""
+    return binary_io.read_json(path, "report") if path.is_file() else None
 
 
 def mask_row(work: Path, gt: Path | None) -> dict[str, Any] | None:

@@ -47,6 +47,11 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
     try:
         yield tmp_path
         os.replace(tmp_path, path)
+    except OSError as exc:  # disk full, quota, a folder where the file should go: path unchanged
+        tmp_path.unlink(missing_ok=True)
+        other = exc.filename not in (None, str(tmp_path), str(path)) and exc.filename
+        because = f" ({other})" if other else ""
+        raise ColmaskError(f"cannot write {path}: {exc.strerror or exc}{because}") from exc
     except BaseException:
         tmp_path.unlink(missing_ok=True)
         raise

@@ -8,12 +8,15 @@ in one flat folder, read with ``--ignore-mask-label 0``.
 
 from __future__ import annotations
 
+import io
+import warnings
 from collections.abc import Iterable
 from pathlib import Path, PurePosixPath
 
 import cv2
 import numpy as np
 
+from colmask.binary_io import read_file
 from colmask.errors import ColmaskError
 from colmask.files import write_image
 
@@ -61,6 +64,26 @@ def write_mask(path: str | Path, valid: np.ndarray) -> Path:
     return write_image(path, np.where(valid, 255, 0).astype(np.uint8))
 
 
+#: deflate's best ratio is 1032:1, and PNG adds a filter byte per row: a mask file cannot hold
+#: more pixels than this per byte, so a header claiming more is corrupt (no decoding attempted)
+_MAX_PIXELS_PER_BYTE = 1100
+
+
+def _image_size(path: Path, data: bytes) -> tuple[int, int]:
+    """(width, height) px from the image header alone; nothing is decoded."""
+    from PIL import Image
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            with Image.open(io.BytesIO(data)) as im:
+                return im.size
+    except Image.DecompressionBombError as exc:
+        raise ColmaskError(f"corrupt mask {path}: {exc}") from exc
+    except Exception as exc:  # Pillow's header parsers raise many types on garbage
+        raise ColmaskError(f"cannot decode mask {path} (corrupt or not an image)") from exc
+
+
 def read_mask(path: str | Path, size: tuple[int, int] | None = None) -> np.ndarray:
     """Read a mask file as [H x W] bool, True = valid (any non-zero value, as COLMAP reads it).
 
@@ -69,8 +92,22 @@ def read_mask(path: str | Path, size: tuple[int, int] | None = None) -> np.ndarr
     path = Path(path)
     if not path.is_file():
         raise ColmaskError(f"mask not found: {path}")
-    mask = cv2.imdecode(np.fromfile(path, np.uint8), cv2.IMREAD_GRAYSCALE)
-    if mask is None:
+    data = read_file(path, "mask")
+    width, height = _image_size(path, data)
+    if size is not None and (width, height) != tuple(size):
+        raise ColmaskError(
+            f"mask {path} is {width}x{height} but its image is {size[0]}x{size[1]}"
+        )
+    if width * height > _MAX_PIXELS_PER_BYTE * len(data):
+        raise ColmaskError(
+            f"corrupt mask {path}: header says {width}x{height} px, more than "
+            f"{len(data)} bytes can hold"
+        )
+    try:
+        mask = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)
+    except cv2.error:
+        mask = None
+    if mask is None or mask.shape != (height, width):
         raise ColmaskError(f"cannot decode mask {path} (corrupt or not an image)")
     if size is not None and (mask.shape[1], mask.shape[0]) != tuple(size):
         raise ColmaskError(

@@ -138,6 +138,9 @@ def read_dmap(path: str | Path) -> DepthData:
     K = r.array("<f8", (3, 3), "K")
     R = r.array("<f8", (3, 3), "R")
     C = r.array("<f8", (3,), "C")
+    # geometry is refused when not finite; the maps below are data and read as they are
+    if not (np.isfinite(K).all() and np.isfinite(R).all() and np.isfinite(C).all()):
+        raise ColmaskError(f"corrupt OpenMVS depth map {path}: non-finite K, R or C")
     depth = r.array("<f4", (dh, dw), "depth map")
     normal = r.array("<f4", (dh, dw, 3), "normal map") if bits & HAS_NORMAL else None
     conf = r.array("<f4", (dh, dw), "confidence map") if bits & HAS_CONF else None

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from colmask import figures, pipeline
+from colmask.binary_io import read_json
 from colmask.files import write_text
 from colmask.images import list_images
 from colmask.markdown import image, table, to_html
@@ -18,7 +18,7 @@ FIGURES = "figures"
 
 
 def _json(path: Path) -> dict:
-    return json.loads(path.read_text()) if path.is_file() else {}
+    return read_json(path, "report") if path.is_file() else {}
 
 
 def overlay_figure(images: Path, masks: Path, out: Path, count: int = 4) -> Path:
