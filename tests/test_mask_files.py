@@ -58,7 +58,7 @@ def test_failed_write_raises_and_leaves_nothing(tmp_path):
     target = tmp_path / "ro"
     target.mkdir()
     (target / "x.png").mkdir()  # a folder where the file should go: the rename must fail
-    with pytest.raises(OSError):
+    with pytest.raises(ColmaskError, match="x.png"):
         write_mask(target / "x.png", np.ones((2, 2), bool))
     assert [p.name for p in target.iterdir()] == ["x.png"]
     with pytest.raises(ValueError, match="H x W"):
