@@ -314,6 +314,9 @@ def _fuzz_model(model_dirs, tmp_path, data, kind: str) -> None:
     else:
         blob = data.draw(_text_mutations(base.decode()))
     model = check_reader(read_model, work / name, blob)
+    if model is not None and kind == "bin":
+        # counts fix a binary file's length: cut or padded, it cannot be read as a model
+        assert len(blob) == len(base), "a binary model file of the wrong length was read"
     if model is not None:
         for camera in model.cameras.values():
             assert np.isfinite(camera.params).all()
@@ -337,6 +340,17 @@ def test_truncated_binary_model_is_refused_not_read_as_garbage(model_dirs, tmp_p
     shutil.copytree(model_dirs["bin"], work)
     (work / "cameras.bin").write_bytes((work / "cameras.bin").read_bytes()[:40])
     with pytest.raises(ColmaskError, match="cameras.bin"):
+        read_model(work)
+
+
+def test_huge_point_count_is_refused_before_pycolmap_allocates_it(model_dirs, tmp_path):
+    """10^12 points in images.bin: std::bad_alloc after a huge reserve, without the walk."""
+    work = tmp_path / "m"
+    shutil.copytree(model_dirs["bin"], work)
+    blob = bytearray((work / "images.bin").read_bytes())
+    struct.pack_into("<Q", blob, 0x50, 10**12)
+    (work / "images.bin").write_bytes(bytes(blob))
+    with pytest.raises(ColmaskError, match=r"images.bin: points of image 1: 1000000000000 x 24"):
         read_model(work)
 
 
