@@ -366,12 +366,17 @@ class PatchMatchBackend(MVSBackend):
             jobs = self.jobs
         return jobs, self.threads if self.threads is not None else (1 if jobs > 1 else None)
 
-    def _settings(self, o: PatchMatchOptions, masks_dir: Path | None) -> dict[str, Any]:
-        """What this run's maps depend on, as it reads back from ``STATE``."""
+    def _settings(self, workspace: Path, o: PatchMatchOptions,
+                  masks_dir: Path | None) -> dict[str, Any]:
+        """What this run's maps depend on, as it reads back from ``STATE``; masks inside the
+        workspace by their relative path, so that a moved workspace still resumes."""
         options = {k: v for k, v in dataclasses.asdict(o).items() if k not in SPEED_ONLY}
+        masks = None if masks_dir is None else Path(masks_dir).resolve()
+        if masks is not None and masks.is_relative_to(workspace.resolve()):
+            masks = masks.relative_to(workspace.resolve())
         return json.loads(json.dumps({
             "preset": self.preset,
-            "masks": None if masks_dir is None else str(Path(masks_dir).resolve()),
+            "masks": None if masks is None else str(masks),
             "mask_margin": self.mask_margin,
             "depth_range": self.fixed_range,
             **options,
@@ -416,7 +421,7 @@ class PatchMatchBackend(MVSBackend):
             masks = None
             if masks_dir is not None:  # every image has a mask of its size, before any work
                 masks = DenseMasks(ws, masks_dir, self.mask_margin)
-        self._check_settings(workspace, self._settings(o, masks_dir))
+        self._check_settings(workspace, self._settings(workspace, o, masks_dir))
         selection = ViewSelectionOptions(max_candidates=o.max_candidates, num_sources=o.num_sources)
         plan: dict[int, dict[str, Any]] = {}
         skipped: list[dict[str, str]] = []
