@@ -309,7 +309,10 @@ def test_rerun_skips_complete_images(mvs_done):
     work, gt = mvs_done
     path = depth_map_path(work, gt["views"][0]["name"])
     before = path.stat().st_mtime_ns
-    run(work, work / "masks", preset="fast")
+    PatchMatchBackend(options=QUICK, threads=1).run(work, work / "masks")
+    assert path.stat().st_mtime_ns == before
+    with pytest.raises(ColmaskError, match="--preset 'paper' -> 'fast'"):  # no mixed maps
+        run(work, work / "masks", preset="fast")
     assert path.stat().st_mtime_ns == before
 
 

@@ -8,7 +8,7 @@ normal maps it writes ``cost_maps/`` (aggregated NCC cost, 2 = none),
 ``confidence_maps/`` (1 - cost, clipped to [0, 1]) and ``weak_maps/``
 (1 = unreliable pixel, which fusion tests with APD's stricter threshold).
 Every file is written atomically; an image whose files all exist is skipped
-on a rerun unless ``overwrite``. ``DENSE/.mvs_state.json`` records what the maps
+on a rerun unless ``overwrite``. ``DENSE/stereo/.mvs_state.json`` records what the maps
 depend on (preset, options, masks, depth range); a rerun with other settings is
 refused, naming them, instead of mixing maps of two settings (or ``overwrite``
 recomputes every image). On the CPU, ``jobs`` reference views are
@@ -57,7 +57,7 @@ from colmask.progress import progress
 from colmask.report import StageTimer, gpu_peak_mib, peak_rss_mib
 
 REPORT = "mvs_report.json"
-STATE = ".mvs_state.json"
+STATE = "stereo/.mvs_state.json"  # beside the maps it describes, and gone with them
 #: PatchMatchOptions fields that change the speed or memory of a run, not its maps
 SPEED_ONLY = ("compile", "kernel", "batch_elements", "source_cache")
 #: how the command line sets each recorded setting, for the messages
@@ -385,7 +385,11 @@ class PatchMatchBackend(MVSBackend):
     def _check_settings(self, workspace: Path, settings: dict[str, Any]) -> None:
         """Refuse maps made with other settings (hours of work), naming them; else record."""
         path = workspace / STATE
-        recorded = json.loads(path.read_text()) if path.is_file() and not self.overwrite else None
+        maps = path.parent / "depth_maps"
+        made = maps.is_dir() and any(maps.iterdir())  # a record without maps holds nothing
+        recorded = json.loads(path.read_text()) if path.is_file() and made else None
+        if self.overwrite:
+            recorded = None
         if recorded is not None and recorded != settings:
             changes = ", ".join(
                 f"{FLAGS.get(k, k)} {recorded.get(k)!r} -> {settings.get(k)!r}"
@@ -396,7 +400,7 @@ class PatchMatchBackend(MVSBackend):
                 f"{workspace} holds depth maps made with other settings ({changes}); rerun "
                 "with those to resume, or pass --overwrite to recompute every image"
             )
-        if recorded is None:
+        if recorded != settings:
             write_json(path, settings)
 
     def run(self, workspace: Path, masks_dir: Path | None = None) -> Path:
