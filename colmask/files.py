@@ -221,14 +221,14 @@ def output_lock(out: str | os.PathLike) -> Iterator[Path]:
         os.close(fd)
 
 
-def remove_partial_files(out: str | os.PathLike) -> list[Path]:
+def remove_partial_files(out: str | os.PathLike, *, recursive: bool = True) -> list[Path]:
     """Delete the temporary files that writes cut short by a killed process left in the
-    folder ``out`` (``atomic_path``'s names); returns them. Call it only on a folder that a
-    colmask stage owns, before resuming it."""
+    folder ``out`` (``atomic_path``'s names), in its subfolders too if ``recursive``; returns
+    them. Call it only on a folder whose lock this process holds, before resuming it."""
     import re
 
     removed = []
-    for path in sorted(Path(out).rglob(".*")):
+    for path in sorted(Path(out).rglob(".*") if recursive else Path(out).glob(".*")):
         match = re.match(_PARTIAL, path.name)
         if not (match and path.is_file() and not path.name.endswith(LOCK_SUFFIX)):
             continue

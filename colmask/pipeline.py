@@ -94,7 +94,8 @@ FLAGS = {
     "mask_margin": "--mask-margin", "fuse_dynamic": "--no-dynamic",
     "fuse_average": "--average", "device": "--mvs-device",
 }
-#: options that change how fast a stage runs, not what it writes (within float rounding)
+#: options that change how fast a stage runs, not what it writes (within float rounding):
+#: the MVS device, and the segmenter's (``segmenter_options["device"]``)
 SPEED_ONLY = ("device",)
 
 
@@ -114,7 +115,8 @@ def stage_options(options: RunOptions, images: Path, stage: str) -> dict[str, An
     if "segmenter_options" in own:  # a None value is no option at all (make_segmenter)
         own["segmenter_options"] = {  # a folder given relative to the cwd is the same folder
             k: str(Path(v).resolve()) if isinstance(v, Path) else v
-            for k, v in (options.segmenter_options or {}).items() if v is not None
+            for k, v in (options.segmenter_options or {}).items()
+            if v is not None and k not in SPEED_ONLY
         }
     if stage in ("masks", "sfm"):
         own["images"] = str(images.resolve())
@@ -131,9 +133,11 @@ def stage_options(options: RunOptions, images: Path, stage: str) -> dict[str, An
 
 def _changes(recorded: dict[str, Any], wanted: dict[str, Any]) -> str:
     """``--flag old -> new`` for each option that differs, for a one-line message."""
-    keys = sorted(set(recorded) | set(wanted), key=list(FLAGS).index)
+    order = list(FLAGS)
+    keys = sorted(set(recorded) | set(wanted),
+                  key=lambda k: order.index(k) if k in order else len(order))
     return ", ".join(
-        f"{FLAGS[k]} {recorded.get(k)!r} -> {wanted.get(k)!r}"
+        f"{FLAGS.get(k, k)} {recorded.get(k)!r} -> {wanted.get(k)!r}"
         for k in keys if recorded.get(k) != wanted.get(k)
     )
 
@@ -223,8 +227,9 @@ def _run_locked(images: Path, work: Path, options: RunOptions, overwrite: bool) 
         recorded = {**_as_json(vars(RunOptions())), **previous.get("options", {})}
         wanted = _as_json(vars(options))
         for name in SPEED_ONLY:
-            recorded.pop(name, None)
-            wanted.pop(name, None)
+            for held in (recorded, wanted, recorded.get("segmenter_options") or {},
+                         wanted.get("segmenter_options") or {}):
+                held.pop(name, None)
         if recorded == wanted:
             return work  # the same run, already complete: nothing to redo
         raise ColmaskError(
@@ -239,7 +244,7 @@ def _run_locked(images: Path, work: Path, options: RunOptions, overwrite: bool) 
                 shutil.rmtree(child)
             elif child.name != INCOMPLETE:
                 child.unlink()
-    remove_partial_files(work)  # what a killed process was writing
+    remove_partial_files(work, recursive=False)  # what a killed run was writing here
     state = _read_json(work / RUN_STATE) or {"stages": {}}
     stale = _plan(work, images, options, state)
     timer = StageTimer()
@@ -247,12 +252,14 @@ def _run_locked(images: Path, work: Path, options: RunOptions, overwrite: bool) 
     workspace = sfm_dir / "dense"
     cloud = work / CLOUD
 
+    ran: list[str] = []  # stages run by this process: the stages after them must run too
+
     def start(stage: str) -> bool:
         """Whether ``stage`` has work to do; if so, its record says what it runs with."""
         record = state["stages"].get(stage)
-        if record is not None and record["finished"] and stage not in stale:
+        if record is not None and record["finished"] and stage not in stale and not ran:
             return False
-        if record is None and stage not in stale and {
+        if record is None and stage not in stale and not ran and {
             # a folder from before the records: a stage whose report exists is kept
             "masks": finished(masks_dir, mask_stage.REPORT),
             "sfm": finished(sfm_dir, SFM_REPORT),
@@ -267,6 +274,7 @@ def _run_locked(images: Path, work: Path, options: RunOptions, overwrite: bool) 
         return True
 
     def done(stage: str) -> None:
+        ran.append(stage)
         state["stages"][stage]["finished"] = True
         write_json(work / RUN_STATE, state)
 
@@ -275,6 +283,7 @@ def _run_locked(images: Path, work: Path, options: RunOptions, overwrite: bool) 
             with output_lock(masks_dir):  # also against `colmask masks` on WORK/masks
                 if "masks" in stale:
                     shutil.rmtree(masks_dir, ignore_errors=True)
+                remove_partial_files(masks_dir)
                 mask_stage.generate(
                     images, masks_dir, segmenter=options.segmenter,
                     segmenter_options=options.segmenter_options, preset=options.mask_preset,
@@ -283,6 +292,7 @@ def _run_locked(images: Path, work: Path, options: RunOptions, overwrite: bool) 
     with timer("sfm"):
         if start("sfm"):
             with output_lock(sfm_dir):
+                remove_partial_files(sfm_dir)
                 sparse.reconstruct(
                     images, sfm_dir, masks_dir if options.sparse_masks else None,
                     preset=options.sfm_preset, camera_model=options.camera_model,
@@ -301,6 +311,7 @@ def _run_locked(images: Path, work: Path, options: RunOptions, overwrite: bool) 
                 shutil.rmtree(dense_masks, ignore_errors=True)
                 undistort_masks(workspace, masks_dir, sfm_dir / "sparse" / "0", out=dense_masks)
             with output_lock(workspace):
+                remove_partial_files(workspace)
                 dense.run(
                     workspace, dense_masks, backend=options.backend, preset=options.mvs_preset,
                     device=options.device, mask_margin=options.mask_margin,

@@ -137,14 +137,22 @@ def test_masks_of_other_options_are_redone_while_no_costly_stage_used_them(work,
 
 
 def test_a_resumed_run_removes_what_a_killed_write_left(work, scene, options, tmp_path):
+    """Killed while writing a depth map: the map is absent, its temporary file is not."""
     copy = _interrupted(work, tmp_path)
     maps = copy / "sfm" / "dense" / "stereo" / "depth_maps"
+    (maps / "frame_0003.jpg.geometric.bin").unlink()
+    state = _json(copy / pipeline.RUN_STATE)
+    state["stages"]["depth"]["finished"] = False
+    del state["stages"]["fusion"]
+    (copy / pipeline.RUN_STATE).write_text(json.dumps(state))
     partial = [maps / ".frame_0003.jpg.geometric.bin.k2x_9abq.bin",
-               copy / ".cloud.ply.a1b2c3d4.ply"]
+               copy / ".run_report.json.a1b2c3d4.json"]
     for path in partial:
         path.write_bytes(b"half a file")
     pipeline.run(scene / "images", copy, options)
     assert not [p for p in partial if p.exists()]
+    assert (maps / "frame_0003.jpg.geometric.bin").is_file()
+    assert _json(copy / pipeline.RUN_STATE)["stages"]["fusion"]["finished"]
 
 
 def test_mvs_refuses_maps_of_other_settings_and_resumes_its_own(work, tmp_path):
