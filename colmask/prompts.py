@@ -215,11 +215,8 @@ def analyse_pair(
         return failed("few_matches")
     confident = alpha >= options.confidence_threshold
     fit = confident if confident.sum() >= options.min_confident else np.ones(m, bool)
-    F, _ = cv2.findFundamentalMat(
-        p0[fit], p1[fit], cv2.USAC_MAGSAC, options.ransac_threshold,
-        options.ransac_confidence, options.ransac_iterations,
-    )
-    if F is None or F.shape != (3, 3):
+    F = _fundamental(p0[fit], p1[fit], options)
+    if F is None:
         return failed("geometry_failed")
     e = symmetric_epipolar_distance(F, p0, p1)
     inlier = e <= options.ransac_threshold
@@ -232,11 +229,8 @@ def analyse_pair(
         # that is the scene (a camera for SfM moves), and the still set is the anomaly.
         rest = ~inlier
         if rest.sum() >= options.min_matches:
-            F2, _ = cv2.findFundamentalMat(
-                p0[rest], p1[rest], cv2.USAC_MAGSAC, options.ransac_threshold,
-                options.ransac_confidence, options.ransac_iterations,
-            )
-            if F2 is not None and F2.shape == (3, 3):
+            F2 = _fundamental(p0[rest], p1[rest], options)
+            if F2 is not None:
                 e2 = symmetric_epipolar_distance(F2, p0, p1)
                 inlier2 = (e2 <= options.ransac_threshold) & rest
                 if (inlier2.sum() >= options.min_matches
@@ -253,7 +247,12 @@ def analyse_pair(
     moving = inlier & (motion >= options.min_dominant_motion)
     fit_h = moving if moving.sum() >= max(8, 0.2 * inlier.sum()) else inlier
     if fit_h.sum() >= 8:
-        H, _ = cv2.findHomography(p0[fit_h], p1[fit_h], cv2.USAC_MAGSAC, options.ransac_threshold)
+        try:
+            H, _ = cv2.findHomography(
+                p0[fit_h], p1[fit_h], cv2.USAC_MAGSAC, options.ransac_threshold
+            )
+        except cv2.error:  # degenerate (collinear) matches: no homography, as for F
+            H = None
     if options.stationary_cue and H is not None:
         predicted = cv2.perspectiveTransform(p0[None].astype(np.float64), H)[0]
         predicted_motion = np.linalg.norm(predicted - p0, axis=1)
@@ -269,6 +268,22 @@ def analyse_pair(
         median_motion_px=round(float(np.median(motion)), 2), scene_swapped=swapped,
     )
     return PairAnalysis(pair, p0, p1, inlier, weight.astype(np.float32), F, H, stats)
+
+
+def _fundamental(p0: np.ndarray, p1: np.ndarray, options: PromptOptions) -> np.ndarray | None:
+    """MAGSAC's fundamental matrix [3 x 3] of matches [M x 2] px, or None where it fails.
+
+    OpenCV 5 raises instead of returning None on degenerate input (all matches on a
+    line or a point, as on a parked camera's repeated frame): that is a failed fit too.
+    """
+    try:
+        F, _ = cv2.findFundamentalMat(
+            p0, p1, cv2.USAC_MAGSAC, options.ransac_threshold,
+            options.ransac_confidence, options.ransac_iterations,
+        )
+    except cv2.error:
+        return None
+    return F if F is not None and F.shape == (3, 3) else None
 
 
 def candidate_cells(

@@ -10,6 +10,7 @@ from fakes.translating import translating_frames
 from colmask import plugins
 from colmask.evaluation.masks import confusion, evaluate
 from colmask.images import list_images
+from colmask.segmenters._parallax import Step
 from colmask.segmenters.geometry import GeometrySegmenter
 
 H, W = 240, 320
@@ -117,8 +118,11 @@ def test_a_wrong_homography_does_not_make_the_scene_still(tmp_path, monkeypatch)
 
     def wrong_step(prompts):
         record(prompts)
+        wrong = np.array([[1.0, 0, 25.0], [0, 1, 0], [0, 0, 1]])
         if prompts.index == 4:  # the scene moves 10 px left per frame; claim 25 px right
-            seg._step[4] = np.array([[1.0, 0, 25.0], [0, 1, 0], [0, 0, 1]])
+            seg._steps[(4, 5)] = Step(wrong)
+        if prompts.index == 5:
+            seg._steps[(5, 4)] = Step(np.linalg.inv(wrong))
 
     monkeypatch.setattr(seg, "_record", wrong_step)
     results = list(seg.segment(sequence))

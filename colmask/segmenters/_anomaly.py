@@ -83,6 +83,18 @@ def stationary_map(
     return np.where(predicted >= min_motion, np.clip(score, 0.0, 1.0), 0.0).astype(np.float32)
 
 
+def texture(gray: np.ndarray, box: int = 9) -> np.ndarray:
+    """Mean gradient magnitude, grey levels / px, over ``box`` px: [h x w] float32.
+
+    DIS flow is measured where the image has structure and interpolated elsewhere;
+    in a flat sky or on a white wall its epipolar error is an artefact of that.
+    """
+    g = gray.astype(np.float32)
+    gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
+    return cv2.blur(cv2.magnitude(gx, gy), (box, box)) * (1.0 / 8.0)  # Sobel's 3x3 gain: 8
+
+
 def epipolar_term(
     image: np.ndarray, other: np.ndarray, flow: np.ndarray, F: np.ndarray,
     threshold: float, low: float, high: float, contrast: float,
@@ -134,35 +146,51 @@ def _envelope_residual(a: np.ndarray, b: np.ndarray, box: int, slack: int) -> np
     return cv2.transform(blurred.astype(np.float32), _SUM)
 
 
+def warp_to(
+    other: np.ndarray, where: np.ndarray, size: tuple[int, int], *, nearest: bool = False,
+) -> np.ndarray:
+    """``other`` sampled where this frame's pixels go: ``where`` is H (this -> other,
+    [3 x 3]) or a positions map ([h x w x 2] float32 px, ``_parallax``); size = (w, h)."""
+    interpolation = cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR
+    if where.shape == (3, 3):
+        return cv2.warpPerspective(
+            other, where, size, flags=interpolation | cv2.WARP_INVERSE_MAP, borderValue=0
+        )
+    return cv2.remap(other, where[..., 0], where[..., 1], interpolation,
+                     borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+
 def _exposed_and_warped(
-    image: np.ndarray, other: np.ndarray, H: np.ndarray
+    image: np.ndarray, other: np.ndarray, where: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """``other`` at ``image``'s exposure, as it is and sampled at H x (this -> other)."""
+    """``other`` at ``image``'s exposure, as it is and sampled at the scene's motion."""
     h, w = image.shape[:2]
     gain = float(image.mean()) / max(float(other.mean()), 1e-3)  # exposure drift
     b = cv2.convertScaleAbs(other, alpha=gain) if abs(gain - 1.0) > 0.01 else other
-    warped = cv2.warpPerspective(b, H, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
-    return b, warped
+    return b, warp_to(b, where, (w, h))
 
 
 def scene_fit_map(
-    image: np.ndarray, other: np.ndarray, H: np.ndarray, box: int, slack: int, fit: float
+    image: np.ndarray, other: np.ndarray, where: np.ndarray, box: int, slack: int, fit: float
 ) -> np.ndarray:
-    """[h x w] bool: the dominant motion H (this -> other, work px) explains the colours,
-    their ``box`` px residual, ``slack`` px tolerant, is under ``fit``."""
-    _, warped = _exposed_and_warped(image, other, H)
+    """[h x w] bool: the scene's motion (``where``: H or a positions map, this -> other,
+    work px) explains the colours, their ``box`` px residual, ``slack`` px tolerant, is
+    under ``fit``."""
+    _, warped = _exposed_and_warped(image, other, where)
     return _envelope_residual(image, warped, box, slack) < fit
 
 
 def stillness_map(
-    image: np.ndarray, other: np.ndarray, H: np.ndarray, box: int, contrast: float, slack: int,
+    image: np.ndarray, other: np.ndarray, where: np.ndarray, box: int, contrast: float, slack: int,
     other_valid: np.ndarray | None = None, scene_fit: float = 10.0, scene_slack: int = 1,
+    self_test: bool = False,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Photometric two-hypothesis test of "this pixel did not move", and where it is defined.
 
-    image, other: [h x w x 3] uint8 working-size frames; H: this -> other, work px.
-    Compares the local (``box`` px) colour residual of the zero-motion hypothesis,
-    r0 = |I(x) - I'(x)|, with that of the dominant motion, rH = |I(x) - I'(H x)|,
+    image, other: [h x w x 3] uint8 working-size frames; where: the scene's motion this ->
+    other, H [3 x 3] or a positions map [h x w x 2] (plane + parallax, ``_parallax``), work
+    px. Compares the local (``box`` px) colour residual of the zero-motion hypothesis,
+    r0 = |I(x) - I'(x)|, with that of the scene's motion, rH = |I(x) - I'(H x)|,
     both with a tolerance of ``slack`` px (a swaying hook; parallax, periodic texture).
     A pixel that rides with the camera fits the first far better; flat areas fit
     both and score 0, so texture-free ground never looks still. Returns the score
@@ -171,16 +199,21 @@ def stillness_map(
     map where it falls inside, and the converse scene score clip((r0 - rH) / contrast,
     0, 1) with ``scene_slack`` px tolerance, where the dominant motion fits (rH <
     ``scene_fit``), else 0: the pixel demonstrably moved with the scene.
+
+    ``self_test``: rH is capped by the residual of the patch against *itself* moved by
+    the scene's motion, |I(x) - I(x + m(x))|. Where that is small (sky, a smooth
+    gradient, a wall of one colour, a stripe along the motion) the patch would look
+    the same whether it moved or not, and a small r0 is no evidence of stillness.
     """
     h, w = image.shape[:2]
-    b, warped = _exposed_and_warped(image, other, H)
+    b, warped = _exposed_and_warped(image, other, where)
     valid = np.ones((h, w), np.uint8) if other_valid is None else other_valid.astype(np.uint8)
-    inside = cv2.warpPerspective(
-        valid, H, (w, h),
-        flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP, borderValue=0,
-    ) > 0
+    inside = warp_to(valid, where, (w, h), nearest=True) > 0
     r0 = _envelope_residual(image, b, box, slack)
     rh = _envelope_residual(image, warped, box, slack)
+    if self_test:  # a patch that looks the same moved by the scene's motion proves nothing
+        moved = warp_to(image, where, (w, h))
+        rh = np.minimum(rh, _envelope_residual(image, moved, box, slack))
     score = np.clip((rh - r0) * (1.0 / contrast), 0.0, 1.0)
     score[~inside] = 0.0
     # the converse, with a tight tolerance (the ``slack`` envelope would take a ground pixel

@@ -30,6 +30,7 @@ screening are the caller's (``colmask.masks``). Every fallback is counted in
 
 from __future__ import annotations
 
+import warnings
 from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
@@ -43,8 +44,12 @@ from colmask.errors import ColmaskError
 from colmask.images import ImageSequence
 from colmask.interfaces import Segmentation, Segmenter
 from colmask.prompts import PRESETS as PROMPT_PRESETS
-from colmask.prompts import ImagePrompts, PromptOptions, scaled, sequence_prompts
-from colmask.segmenters import _anomaly, _refine
+from colmask.prompts import ImagePrompts, PairGeometry, PromptOptions, scaled, sequence_prompts
+from colmask.segmenters import _anomaly, _parallax, _refine
+
+
+class GeometryWarning(UserWarning):
+    """The sequence defeated the segmenter in a way the user should hear about."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -69,6 +74,14 @@ class GeometryOptions:
     scene_fit: float = 10.0  # RGB-sum residual under which the scene's motion fits a pixel
     scene_slack: int = 1  # px, tolerance of that scene test (tight: a pixel beside a cable)
     scene_veto: float = 0.1  # scene score above which a pixel is never occluder (1 = off)
+    parallax_sigma: float = 16.0  # px, plane + parallax: scene matches' reach (0 = H alone)
+    parallax_min_motion: float = 0.75  # share of H's motion a match must move to shape the field
+    still_self_test: bool = True  # no stillness where the patch looks alike moved (sky, flat)
+    flow_inside: bool = True  # no flow evidence where the scene's motion leaves the other frame
+    flow_texture: float = 1.0  # grey levels / px, 9 px mean gradient under which flow is blind
+    #: an image abstains (border-only mask) when the scene's motion explains less than this
+    #: share of its textured pixels in a neighbour (do no harm: docs/masks.md, "Abstention")
+    min_scene_explained: float = 0.5
     anomaly_threshold: float = 0.35  # combined anomaly above which a pixel seeds a region ...
     grow_threshold: float = 0.12  # ... which grows over connected pixels above this
     blur_sigma: float = 1.0  # px, smoothing of the anomaly map before thresholding
@@ -154,7 +167,8 @@ class GeometrySegmenter(Segmenter):
         self._sequence = sequence
         self._images: dict[int, np.ndarray] = {}  # working-size RGB frames
         self._borders: dict[int, np.ndarray] = {}
-        self._step: dict[int, np.ndarray | None] = {}  # H_{k -> k+1}, work px
+        self._steps: dict[tuple[int, int], _parallax.Step] = {}  # scene motion a -> b = a +- 1
+        self._identity = _parallax.identity(self._work)
         lag = max(o.still_offsets, 1) if o.stationary_cue else 1
         pending: list[ImagePrompts] = []
         waiting: list[Segmentation] = []  # frames before the first usable mask
@@ -185,20 +199,67 @@ class GeometrySegmenter(Segmenter):
                 for k in [k for k in self._images if k < current.index - lag]:
                     del self._images[k]
                     self._borders.pop(k, None)
+                for key in [key for key in self._steps if max(key) < current.index - lag]:
+                    del self._steps[key]
         for early in waiting:  # no frame had geometry: empty occluders (border-only)
             self._warn(early, "no_mask_found")
             yield early
+        for message in self._sequence_warnings(len(sequence)):
+            warnings.warn(f"geometry segmenter: {message}", GeometryWarning, stacklevel=2)
+
+    def _sequence_warnings(self, n: int) -> list[str]:
+        """One line for each way the whole sequence defeated the segmenter (bad input)."""
+        said = []
+        total = sum(self.pairs.values())
+        failed = total - self.pairs.get("ok", 0)
+        if n < 2:
+            said.append("one image: no neighbour to compare, the mask is border-only")
+        elif total and failed > total / 2:
+            said.append(
+                f"{failed} of {total} neighbouring frame pairs do not match (featureless, "
+                "no overlap, or frames out of temporal order): masks there are propagated "
+                "or border-only"
+            )
+        if self.comparisons.get("static") and not self.comparisons.get("used"):
+            said.append(
+                "the camera barely moves between frames: an occluder that rides with it "
+                "cannot be told from the scene, and none was masked for stillness"
+            )
+        if self.warnings.get("abstained"):
+            said.append(
+                f"{self.warnings['abstained']} of {n} images abstained (border-only masks): "
+                f"the scene's motion explains under {self.options.min_scene_explained:.0%} "
+                "of their textured pixels (strong parallax, a moving or non-rigid scene, a "
+                "wide baseline); per-image reasons in prompts.json"
+            )
+        return said
 
     def _record(self, prompts: ImagePrompts) -> None:
         for pair in prompts.pairs:
             self.pairs[pair_status(prompts, pair.other)] += pair.other > prompts.index
-            if pair.other == prompts.index + 1:
-                H = pair.H_this_to_other if pair.ok else None
-                self._step[prompts.index] = (
-                    None if H is None else _anomaly.to_work(H, self._scale, "H")
-                )
+            if pair.ok and pair.H_this_to_other is not None:
+                self._steps[(prompts.index, pair.other)] = self._scene_step(pair)
         for key in prompts.info.get("warnings", []):
             self.warnings[key.split(": ")[-1]] += 1
+
+    def _scene_step(self, pair: PairGeometry) -> _parallax.Step:
+        """The scene's motion to ``pair.other`` in work px: H plus the parallax of its
+        scene matches (epipolar inliers that are not stationary)."""
+        s, po = self._scale, self._prompt_options
+        H = _anomaly.to_work(pair.H_this_to_other, s, "H")
+        this = (pair.points_this + 0.5) * s - 0.5
+        other = (pair.points_other + 0.5) * s - 0.5
+        predicted = np.linalg.norm(cv2.perspectiveTransform(
+            this[None].astype(np.float64), H)[0] - this, axis=1) if len(this) else np.zeros(0)
+        moved = np.linalg.norm(other - this, axis=1)
+        stationary = (predicted >= po.min_dominant_motion * s) & (
+            moved < self.options.parallax_min_motion * predicted
+        )
+        scene = pair.inlier & ~stationary
+        field = _parallax.residual_field(
+            this[scene], other[scene], H, self._work, self.options.parallax_sigma
+        )
+        return _parallax.Step(H, field)
 
     def _image(self, k: int) -> np.ndarray:
         if k not in self._images:
@@ -214,15 +275,17 @@ class GeometrySegmenter(Segmenter):
             self._borders[k] = _refine.dark_border(self._image(k))
         return self._borders[k]
 
-    def _homography(self, c: int, k: int) -> np.ndarray | None:
-        """H from frame c to frame k (work px), composed from the adjacent steps."""
-        H = np.eye(3)
-        for j in range(c, k) if k > c else range(c - 1, k - 1, -1):
-            step = self._step.get(j)
-            if step is None:
+    def _scene(self, c: int, k: int) -> np.ndarray | None:
+        """Where frame c's pixels go in frame k under the scene's motion: a positions map
+        [h x w x 2] float32 work px, composed from the adjacent steps (None: a step failed)."""
+        positions = self._identity
+        step = 1 if k > c else -1
+        for j in range(c, k, step):
+            motion = self._steps.get((j, j + step))
+            if motion is None:
                 return None
-            H = (step if k > c else np.linalg.inv(step)) @ H
-        return H
+            positions = motion.apply(positions)
+        return positions
 
     def _stillness(self, c: int, image: np.ndarray) -> list[np.ndarray]:
         """Frame c's combined stillness and scene scores ([h x w] float32 each), or [] without
@@ -239,14 +302,18 @@ class GeometrySegmenter(Segmenter):
         """
         o, po = self.options, self._prompt_options
         n = len(self._sequence)
-        scores, scenes, defined, homographies = [], [], [], []
+        scores, scenes, defined, motions = [], [], [], []
         for k in range(max(0, c - o.still_offsets), min(n, c + o.still_offsets + 1)):
-            H = None if k == c else self._homography(c, k)
-            if H is None or _motion(H, self._work) < po.min_dominant_motion * self._scale:
+            where = None if k == c else self._scene(c, k)
+            if where is None:
+                continue
+            if _parallax.median_motion(where) < po.min_dominant_motion * self._scale:
+                self.comparisons["static"] += 1
                 continue  # a camera that did not move cannot tell still from scene
             score, inside, scene = _anomaly.stillness_map(
-                image, self._image(k), H, o.still_box, o.still_contrast, o.still_slack,
+                image, self._image(k), where, o.still_box, o.still_contrast, o.still_slack,
                 other_valid=~self._border(k), scene_fit=o.scene_fit, scene_slack=o.scene_slack,
+                self_test=o.still_self_test,
             )
             if float(scene.sum()) < float(score.sum()):
                 self.comparisons["rejected"] += 1
@@ -255,7 +322,7 @@ class GeometrySegmenter(Segmenter):
             scores.append(score)
             scenes.append(scene)
             defined.append(inside)
-            homographies.append(H)
+            motions.append(where)
         if not scores:
             return []
         # the first pass only marks the still region: a plain mean over defined maps will do
@@ -263,11 +330,8 @@ class GeometrySegmenter(Segmenter):
         first = np.sum([np.where(d, m, 0) for m, d in zip(scores, defined, strict=True)], 0) / count
         hidden = (first > o.anomaly_threshold).astype(np.uint8)
         if hidden.any():
-            h, w = hidden.shape
-            for j, H in enumerate(homographies):
-                behind = cv2.warpPerspective(
-                    hidden, H, (w, h), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP
-                ) > 0
+            for j, where in enumerate(motions):
+                behind = _anomaly.warp_to(hidden, where, self._work, nearest=True) > 0
                 defined[j] = defined[j] & ~behind
         return [_robust_top(scores, defined), _robust_top(scenes, defined)]
 
@@ -279,7 +343,8 @@ class GeometrySegmenter(Segmenter):
         o, po, c = self.options, self._prompt_options, prompts.index
         image = self._image(c)
         gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
-        epi = []
+        epi, explained = [], []
+        blind = _anomaly.texture(gray) < o.flow_texture if o.flow_texture > 0 else None
         for pair in prompts.pairs if o.flow_cue else []:
             if not pair.ok or pair.F_this_to_other is None:
                 continue
@@ -290,18 +355,42 @@ class GeometrySegmenter(Segmenter):
                 image, other, flow, F, po.ransac_threshold * self._scale,
                 o.epipolar_low, o.epipolar_high, o.flow_contrast,
             )
-            H = self._homography(c, pair.other)
-            if o.flow_scene_test and H is not None:  # both fit: the flow proves nothing
-                term[_anomaly.scene_fit_map(
-                    image, other, H, o.still_box, o.scene_slack, o.scene_fit
-                )] = 0.0
+            where, share = self._scene(c, pair.other), None
+            if where is not None:
+                fits = _anomaly.scene_fit_map(
+                    image, other, where, o.still_box, o.scene_slack, o.scene_fit
+                )
+                valid = (~self._border(pair.other)).astype(np.uint8)
+                inside = _anomaly.warp_to(valid, where, self._work, nearest=True) > 0
+                judged = inside & (~blind if blind is not None else True)
+                share = float(fits[judged].mean()) if judged.any() else 0.0
+                explained.append(share)
+                if o.flow_scene_test:  # both fit: the flow proves nothing
+                    term[fits] = 0.0
+                if o.flow_inside:  # no counterpart: DIS extrapolates
+                    term[~inside] = 0.0
+            if blind is not None:  # flat (sky, a white wall): the flow is interpolated there
+                term[blind] = 0.0
+            if share is not None and share < o.min_scene_explained:
+                continue  # this pair's motion model does not fit: its flow proves nothing
             epi.append(term)
-        still = self._stillness(c, image) if o.stationary_cue else []
+        # abstain where no neighbour's motion model fits (one may fail across a fast slew)
+        unfit = bool(explained) and max(explained) < o.min_scene_explained
+        still = self._stillness(c, image) if o.stationary_cue and not unfit else []
         geometry = any(p.ok for p in prompts.pairs)
         info: dict[str, Any] = {"geometry": geometry, "maps": len(epi) + len(still)}
+        if explained:
+            info["scene_explained"] = round(max(explained), 4)
         info["warnings"] = list(prompts.info.get("warnings", []))
         result = Segmentation(c, np.zeros(self._full, bool), prompts.points,
                               {**prompts.to_json(), **info})
+        if unfit:
+            # the motion model does not describe this image: no evidence it gives is sound
+            result.info["abstained"] = (
+                f"motion_model_unfit: scene explains {max(explained):.2f} of textured pixels"
+            )
+            self._warn(result, "abstained")
+            return result
         if not geometry or (not epi and not still):
             return result
         # an occluder violates both pairs; flow failures (pixels leaving the view,
@@ -367,13 +456,6 @@ def _chain(iterable, sentinel):
     """``iterable`` followed by one ``sentinel`` (marks the end of the stream)."""
     yield from iterable
     yield sentinel
-
-
-def _motion(H: np.ndarray, size: tuple[int, int]) -> float:
-    """Median displacement px of the image corners and centre under H."""
-    w, h = size
-    pts = np.float64([[[0, 0], [w - 1, 0], [0, h - 1], [w - 1, h - 1], [w / 2, h / 2]]])
-    return float(np.median(np.linalg.norm(cv2.perspectiveTransform(pts, H)[0] - pts[0], axis=1)))
 
 
 def pair_status(prompts: ImagePrompts, other: int) -> str:
