@@ -1,6 +1,24 @@
 """Occluder-mask benchmark of the ``geometry`` segmenter (docs/benchmarks.md).
 
+    python benchmarks/bench_masks.py --suite tune|held-out|all [--data DIR] [--only NAME,...]
     python benchmarks/bench_masks.py [--data DIR] [--datasets crane-easy,crane-hard,crane-traffic]
+
+``--suite`` runs the wider evaluation set (docs/masks.md, "The evaluation set") and prints
+one table: the ``tune`` split is what the segmenter's settings were chosen on, the
+``held-out`` split is looked at only to report (never to choose a setting):
+
+- synthetic crane presets: seed 0 is ``tune``; seeds 1 and 2 (``--seeds``) and six new
+  variants of crane-easy (rig height, thin cables, a slew jump, weak texture, a beam on
+  two hoist lines, no shadows and a label-textured hook) are ``held-out``;
+- DAVIS-2016 real footage with a moving object (``mask_data.DAVIS_TUNE`` / ``DAVIS_HELD_OUT``):
+  the raw occluder against the object;
+- real photo sets with no occluder (sceaux is ``tune``, every ``extra/<name>`` is
+  ``held-out``): the share of pixels masked, which should be about 0;
+- real-background composites (``mask_data.composite``: a hook rig and a date plate drawn
+  onto DAVIS frames, the object counted as occluder), of the split of their DAVIS sequence.
+
+Real data comes from ``COLMASK_DATA`` (else ``../shared/data``); a set that is not there
+is left out with a note. The rest of this docstring is the original Table 2 run:
 
 For every synthetic sequence (rendered once into ``--data``, seed 0) and every
 variant, runs the whole mask stage (``colmask.masks.generate``: segmenter,
@@ -94,12 +112,13 @@ def davis(folder: Path) -> dict:
     from colmask.segmenters.geometry import GeometrySegmenter
 
     sequence = list_images(folder / "images")
-    counts = []
+    counts, abstained = [], 0
     for result in GeometrySegmenter().segment(sequence):
         stem = Path(sequence.names[result.index]).stem
         gt = cv2.imread(str(folder / "gt" / f"{stem}.png"), cv2.IMREAD_GRAYSCALE) > 0
         counts.append(confusion(result.occluder, gt))
-    return summarize(counts)
+        abstained += bool(result.info.get("abstained"))
+    return {**summarize(counts), "abstained": abstained}
 
 
 def figure(images: Path, index: int, out: Path, context: int = 5) -> Path:
@@ -133,6 +152,145 @@ def figure(images: Path, index: int, out: Path, context: int = 5) -> Path:
     return out
 
 
+# -- the wider evaluation set (--suite) ----------------------------------------------------------
+
+#: crane-easy variants the segmenter was never tuned on: ``SynthOptions`` changes, 30 frames
+VARIANTS_SYNTH = {
+    "low-rig": {"camera_height_m": 24.0, "rope_length_m": (8.0, 12.0)},
+    "thin-cables": {"falls": 6, "cable_width_m": 0.03},
+    "slew-jump": {"boundaries": (0.5,), "boundary_slew_deg": 28.0},
+    "weak-texture": {"ground_contrast": 0.3},
+    "beam-two-lines": {"load": "beam", "second_cables": True},
+    "no-shadows-label": {"shadows": False, "hook_material": "label"},
+}
+SYNTH_PRESETS = ("crane-easy", "crane-hard", "crane-traffic")
+VARIANT_FRAMES = 30
+
+
+def synth_case(data: Path, preset: str, seed: int, changes: dict | None = None,
+               frames: int | None = None, label: str | None = None) -> Path:
+    from colmask.synth import generate
+
+    out = data / "suite" / (label or f"{preset}-s{seed}")
+    if not (out / "gt" / "masks").is_dir():
+        generate(out, preset=preset, seed=seed, frames=frames, changes=changes, overwrite=True)
+    return out
+
+
+def score_stage(seq: Path, work: Path, ignore: Path | None) -> dict:
+    """The whole mask stage on ``seq/images``, scored against ``seq/gt/masks``."""
+    from colmask.evaluation.masks import evaluate
+    from colmask.masks import generate
+
+    start = time.perf_counter()
+    out = generate(seq / "images", work, overwrite=True)
+    seconds = time.perf_counter() - start
+    scores = evaluate(out, seq / "gt" / "masks", ignore=ignore)
+    prompts = json.loads((out / "prompts.json").read_text())["images"]
+    return {"mIoU": scores["mIoU"], "mRecall": scores["mRecall"],
+            "mPrecision": scores["mPrecision"], "masked": _masked(out, prompts),
+            "abstained": sum(1 for p in prompts if p.get("abstained")),
+            "images": len(prompts), "s_per_image": seconds / len(prompts)}
+
+
+def _masked(out: Path, prompts: list[dict]) -> float:
+    """Mean share of each image's pixels masked as occluder (the border left out)."""
+    return float(sum(p["foreground_ratio"] for p in prompts) / max(len(prompts), 1))
+
+
+def score_davis(folder: Path) -> dict:
+    start = time.perf_counter()
+    d = davis(folder)
+    return {"mIoU": d["mIoU"], "mRecall": d["mRecall"], "mPrecision": d["mPrecision"],
+            "masked": None, "abstained": d.get("abstained", 0), "images": d["n_images"],
+            "s_per_image": (time.perf_counter() - start) / d["n_images"]}
+
+
+def suite_cases(data: Path, split: str, seeds: list[int]) -> list[tuple[str, str, object]]:
+    """(name, split, thunk) per case; the thunk returns its scores."""
+    import mask_data
+
+    cases: list[tuple[str, str, object]] = []
+    want = {"tune", "held-out"} if split == "all" else {split}
+    for preset in SYNTH_PRESETS:
+        for seed in [0, *seeds]:
+            part = "tune" if seed == 0 else "held-out"
+            if part in want:
+                cases.append((f"synth {preset} seed {seed}", part, lambda p=preset, s=seed: (
+                    score_stage(q := synth_case(data, p, s), data / "out" / q.name,
+                                q / "gt" / "camera_mask.png"))))
+    if "held-out" in want:
+        for name, changes in VARIANTS_SYNTH.items():
+            cases.append((f"variant {name}", "held-out", lambda n=name, c=changes: (
+                score_stage(q := synth_case(data, "crane-easy", 3, c, VARIANT_FRAMES, n),
+                            data / "out" / q.name, q / "gt" / "camera_mask.png"))))
+    root = mask_data.data_root()
+    if root is None:
+        print("no real data (set COLMASK_DATA): DAVIS, photo sets and composites left out")
+        return cases
+    for part, names in (("tune", mask_data.DAVIS_TUNE), ("held-out", mask_data.DAVIS_HELD_OUT)):
+        if part not in want:
+            continue
+        for name in names:
+            folder = root / "davis" / name
+            if (folder / "images").is_dir():
+                cases.append((f"davis {name}", part, lambda f=folder: score_davis(f)))
+        first = names[0]
+        if (root / "davis" / first / "images").is_dir():
+            def composite(first=first):
+                out = data / "suite" / f"composite-{first}"
+                if not (out / "manifest.json").is_file():
+                    mask_data.composite(root / "davis" / first / "images", out, seed=0,
+                                        kind="rig+overlay", object_gt_dir=root / "davis" / first
+                                        / "gt", overwrite=True)
+                return score_stage(out, data / "out" / out.name, out / "gt" / "camera_mask.png")
+            cases.append((f"composite rig+overlay on {first}", part, composite))
+    for name, images in mask_data.photo_sets(root).items():
+        part = "tune" if name == "sceaux" else "held-out"
+        if part in want:
+            cases.append((f"photos {name} (no occluder)", part,
+                          lambda i=images, n=name: score_photos(i, data / "out" / f"photos-{n}")))
+    return cases
+
+
+def score_photos(images: Path, work: Path) -> dict:
+    from colmask.masks import generate
+
+    start = time.perf_counter()
+    out = generate(images, work, overwrite=True)
+    prompts = json.loads((out / "prompts.json").read_text())["images"]
+    return {"mIoU": None, "mRecall": None, "mPrecision": None, "masked": _masked(out, prompts),
+            "abstained": sum(1 for p in prompts if p.get("abstained")), "images": len(prompts),
+            "s_per_image": (time.perf_counter() - start) / len(prompts)}
+
+
+def run_suite(data: Path, split: str, seeds: list[int], only: list[str], json_out) -> None:
+    import warnings
+
+    warnings.simplefilter("ignore")  # the segmenter's one-line warnings: counted in the table
+    rows = []
+    for name, part, thunk in suite_cases(data, split, seeds):
+        if only and not any(o in name for o in only):
+            continue
+        r = thunk()
+        rows.append({"case": name, "split": part, **r})
+        print(_row(rows[-1]), flush=True)
+    print("\n| case | split | images | occluder mIoU | mRecall | mPrecision | masked | "
+          "abstained | s/image |\n| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+    for row in rows:
+        print(_row(row))
+    if json_out:
+        json_out.write_text(json.dumps(rows, indent=2))
+
+
+def _row(r: dict) -> str:
+    def f(v, spec=".3f"):
+        return "—" if v is None else format(v, spec)
+    return (f"| {r['case']} | {r['split']} | {r['images']} | {f(r['mIoU'])} | {f(r['mRecall'])} "
+            f"| {f(r['mPrecision'])} | {f(r['masked'], '.2%')} | {r['abstained']} "
+            f"| {r['s_per_image']:.2f} |")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", type=Path, default=Path(tempfile.gettempdir()) / "colmask-bench")
@@ -143,8 +301,16 @@ def main() -> None:
     parser.add_argument("--no-davis", dest="davis", action="store_false",
                         help="skip ../shared/data/davis (real footage, moving objects)")
     parser.add_argument("--figures", type=Path, help="write prompt figures here and stop")
+    parser.add_argument("--suite", choices=("tune", "held-out", "all"),
+                        help="run the wider evaluation set (one split, or both) and stop")
+    parser.add_argument("--seeds", default="1,2", help="held-out seeds of the crane presets")
+    parser.add_argument("--only", default="", help="comma-separated substrings of case names")
     args = parser.parse_args()
     os.environ.setdefault("COLMASK_PROGRESS", "0")
+    if args.suite:
+        seeds = [int(s) for s in args.seeds.split(",") if s]
+        run_suite(args.data, args.suite, seeds, [o for o in args.only.split(",") if o], args.json)
+        return
     if args.figures:
         args.figures.mkdir(parents=True, exist_ok=True)
         for name, index in (("crane-easy", 30), ("crane-hard", 30)):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import cv2
 import numpy as np
 import pytest
@@ -194,3 +196,93 @@ def test_crane_small_through_the_masks_stage(crane_small, tmp_path):
     metrics = evaluate(out, crane_small / "gt" / "masks")
     assert metrics["n_images"] == len(list((crane_small / "images").iterdir()))
     assert metrics["mIoU"] > 0.5 and metrics["mRecall"] > 0.7
+
+
+def write_two_depths(folder, n: int, far: float = 2.5, near: float = 10.0):
+    """A camera translating along x over near ground (``near`` px/frame) with a far band
+    above it (``far`` px/frame: trees behind a facade); no occluder at all."""
+    h, w = H, W
+    base = texture(h, w + 40 * n, 5)
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+    disparity = np.where(ys < h // 3, far, near + 1.5 * np.sin(xs / 37.0)).astype(np.float32)
+    folder.mkdir(parents=True, exist_ok=True)
+    for t in range(n):
+        img = cv2.remap(base, xs + t * disparity, ys, cv2.INTER_LINEAR)
+        cv2.imwrite(str(folder / f"f{t:02d}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    return list_images(folder)
+
+
+def test_plane_and_parallax_explain_a_far_layer_that_one_homography_does_not(tmp_path):
+    """A band that moves a quarter as fast as the ground (trees behind a facade): under
+    one homography it is unexplained, which is what made parallax look like an occluder
+    and makes an image abstain; the residual field, fitted to the band's own matches,
+    explains it (``scene_explained``: share of textured pixels the scene's motion fits)."""
+    sequence = write_two_depths(tmp_path / "images", 7)
+    plain = GeometrySegmenter()
+    plain.options = dataclasses.replace(plain.options, parallax_sigma=0.0)
+    explained_plain = [r.info["scene_explained"] for r in plain.segment(sequence)]
+    results = list(GeometrySegmenter().segment(sequence))
+    assert max(explained_plain) < 0.75
+    assert min(r.info["scene_explained"] for r in results) > 0.8
+    assert max(r.occluder.mean() for r in results) < 0.01  # and no occluder is invented
+
+
+def test_residual_field_follows_its_matches_and_fades_to_h_without_them():
+    from colmask.segmenters._parallax import Step, identity, residual_field
+
+    rng = np.random.default_rng(0)
+    this = rng.uniform([0, 0], [160, 120], (300, 2)).astype(np.float32)  # left half only
+    other = this + np.float32([6.0, 0.0])
+    H = np.eye(3)
+    field = residual_field(this, other, H, (320, 120), sigma=16.0)
+    moved = Step(H, field).apply(identity((320, 120)))
+    shift = moved[..., 0] - identity((320, 120))[..., 0]
+    assert np.abs(shift[20:100, 20:140] - 6.0).max() < 0.6  # among the matches
+    assert np.abs(shift[:, 260:]).max() < 0.1  # far from any match: H alone
+    assert residual_field(this[:0], other[:0], H, (320, 120), sigma=16.0) is None
+
+
+def test_flat_areas_have_no_texture_for_the_flow():
+    from colmask.segmenters._anomaly import texture as texture_map
+
+    gray = cv2.cvtColor(texture(H, W, 2), cv2.COLOR_RGB2GRAY)
+    sky = np.linspace(180, 200, W, dtype=np.float32)[None].repeat(H, 0).astype(np.uint8)
+    assert texture_map(gray).min() > 1.0 > texture_map(sky).max()
+
+
+def test_a_fit_that_opencv_refuses_is_a_failed_fit_not_an_exception():
+    """OpenCV 5's MAGSAC raises (``!model.empty()``) on some real match sets instead of
+    returning no matrix: these are 1117 SIFT matches of DAVIS goat frames 31-32, kept as
+    they were. The pair then fails like any other (``geometry_failed``), never the run."""
+    from pathlib import Path
+
+    from colmask.interfaces import MatchResult
+    from colmask.prompts import PromptOptions, analyse_pair
+
+    data = np.load(Path(__file__).parent / "data" / "magsac_raises.npz")
+    p0, p1 = data["p0"], data["p1"]
+    with pytest.raises(cv2.error):  # the input still trips OpenCV itself
+        cv2.findFundamentalMat(p0, p1, cv2.USAC_MAGSAC, float(data["thr"]), 0.999, 2000)
+    index = np.arange(len(p0))
+    result = MatchResult(p0, p1, np.column_stack([index, index]), np.ones(len(p0), np.float32))
+    options = PromptOptions(reference_width=0, ransac_threshold=float(data["thr"]))
+    analysis = analyse_pair((31, 32), result, options)
+    assert analysis.stats["status"] == "geometry_failed" and analysis.F is None
+
+
+def test_a_photo_set_without_occluders_gets_almost_no_mask(shared_data, tmp_path):
+    """Real photos of a building (wide baseline, sky, parallax): the motion model does not
+    fit them, so the segmenter abstains, says so once, and masks (nearly) nothing."""
+    images = tmp_path / "images"
+    images.mkdir()
+    for path in sorted((shared_data / "sceaux" / "images").glob("*.JPG"))[3:7]:
+        # a third of the size, for speed
+        small = cv2.resize(cv2.imread(str(path)), (944, 709), interpolation=cv2.INTER_AREA)
+        cv2.imwrite(str(images / path.name), small)
+    seg = GeometrySegmenter()
+    with pytest.warns(UserWarning, match="abstained"):
+        results = list(seg.segment(list_images(images)))
+    assert np.mean([r.occluder.mean() for r in results]) < 0.02
+    assert seg.report()["warnings"].get("abstained", 0) >= 2
+    assert all("motion_model_unfit" in r.info["abstained"] for r in results
+               if r.info.get("abstained"))

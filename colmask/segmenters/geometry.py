@@ -76,7 +76,10 @@ class GeometryOptions:
     scene_veto: float = 0.1  # scene score above which a pixel is never occluder (1 = off)
     parallax_sigma: float = 16.0  # px, plane + parallax: scene matches' reach (0 = H alone)
     parallax_min_motion: float = 0.75  # share of H's motion a match must move to shape the field
-    still_self_test: bool = True  # no stillness where the patch looks alike moved (sky, flat)
+    #: the field is fitted only where H explains fewer of the epipolar inliers than this: a
+    #: near-planar scene (a crane camera over the ground) keeps H alone
+    parallax_planar: float = 0.8
+    still_self_test: bool = False  # no stillness where the patch looks alike moved (not taken)
     flow_inside: bool = True  # no flow evidence where the scene's motion leaves the other frame
     flow_texture: float = 1.0  # grey levels / px, 9 px mean gradient under which flow is blind
     #: an image abstains (border-only mask) when the scene's motion explains less than this
@@ -256,6 +259,10 @@ class GeometrySegmenter(Segmenter):
             moved < self.options.parallax_min_motion * predicted
         )
         scene = pair.inlier & ~stationary
+        h_fits = np.linalg.norm(cv2.perspectiveTransform(this[None].astype(np.float64), H)[0]
+                                - other, axis=1) <= po.ransac_threshold * s if len(this) else []
+        if not pair.inlier.any() or np.mean(h_fits[pair.inlier]) >= self.options.parallax_planar:
+            return _parallax.Step(H)  # near-planar: H alone describes the scene
         field = _parallax.residual_field(
             this[scene], other[scene], H, self._work, self.options.parallax_sigma
         )

@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import os
 import shutil
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
 from colmask import __version__
+from colmask.errors import ColmaskError
 from colmask.files import finish_output, prepare_output, write_bytes, write_json
 from colmask.mask_files import CAMERA_MASK, colmap_mask_name, write_mask
 from colmask.progress import progress
@@ -98,13 +99,19 @@ def _albedo_srgb(bank, mesh, tri, bary, footprint_m: float) -> np.ndarray:
 
 def generate(out: str | os.PathLike, preset: str = "crane-small", seed: int = 0,
              frames: int | None = None, size: tuple[int, int] | None = None,
-             overwrite: bool = False) -> Path:
+             overwrite: bool = False, changes: dict | None = None) -> Path:
     """Render preset ``preset`` into ``out`` and return ``out`` (holding ``images/``, ``gt/``).
 
-    ``frames`` / ``size`` = (width, height) px override the preset's. The same arguments
-    give byte-identical files. Refuses a finished ``out`` unless ``overwrite``.
+    ``frames`` / ``size`` = (width, height) px override the preset's, and ``changes``
+    any other :class:`SynthOptions` field (a variant, e.g. ``{"falls": 6}``). The same
+    arguments give byte-identical files. Refuses a finished ``out`` unless ``overwrite``.
     """
     options = resolve(preset, frames=frames, size=size)
+    if changes:
+        unknown = set(changes) - set(SynthOptions.__dataclass_fields__)
+        if unknown:
+            raise ColmaskError(f"unknown synth option(s): {', '.join(sorted(unknown))}")
+        options = replace(options, **changes)
     out = prepare_output(out, overwrite=overwrite)
     for stale in (out / "images", out / "gt"):
         # an interrupted run is rendered again from scratch (frames are cheap); clearing
@@ -113,7 +120,8 @@ def generate(out: str | os.PathLike, preset: str = "crane-small", seed: int = 0,
     world = build_world(options, seed)
     truth = _Truth(world)
     _render_frames(world, seed, out, truth, desc=f"synth {preset}")
-    truth.write(out / "gt", {"preset": preset, "seed": seed})
+    meta = {"preset": preset, "seed": seed, **({"changes": changes} if changes else {})}
+    truth.write(out / "gt", meta)
     finish_output(out)
     return out
 
