@@ -179,3 +179,16 @@ def test_mvs_refuses_maps_of_other_settings_and_resumes_its_own(work, tmp_path):
     dense.run(ws, ws / "masks", preset="fast", seed=7, overwrite=True)  # recomputes every map
     assert _json(ws / "mvs_report.json")["options"]["seed"] == 7
     assert all(depth_map_path(ws, n, "geometric").stat().st_mtime_ns != kept[n] for n in kept)
+
+
+def test_overwrite_starts_an_interrupted_run_again(work, scene, options, tmp_path):
+    import dataclasses
+
+    copy = _interrupted(work, tmp_path)
+    (copy / "leftover.txt").write_text("from the interrupted run")
+    other = dataclasses.replace(options, mask_preset="fast", fuse_average=True)
+    pipeline.run(scene / "images", copy, other, overwrite=True)  # nothing refused
+    assert not (copy / "leftover.txt").exists()
+    state = _json(copy / pipeline.RUN_STATE)["stages"]
+    assert state["sfm"]["options"]["mask_preset"] == "fast"
+    assert _json(copy / pipeline.FUSE_REPORT)["options"]["average"] is True
