@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from colmask import pipeline, plugins
+from colmask.binary_io import read_json
 from colmask.errors import ColmaskError
 from colmask.files import INCOMPLETE, finish_output, prepare_output, write_json
 from colmask.pipeline import RUN_REPORT, RunOptions
@@ -133,7 +134,9 @@ def method_state(work: Path, method: Method) -> str:
     report_path = work / RUN_REPORT
     if not report_path.is_file():
         raise ColmaskError(f"{work} is not a finished colmask run; pass --overwrite")
-    ran = json.loads(report_path.read_text()).get("options", {})
+    ran = read_json(report_path, "run report").get("options", {})
+    if not isinstance(ran, dict):
+        raise ColmaskError(f"corrupt run report {report_path}: options is not an object")
     wanted = _as_json(method.options)
     differ = sorted(k for k in wanted if ran.get(k) != wanted[k])
     if differ:
@@ -186,7 +189,7 @@ def _prepare(report: Path, images: Path, methods: list[Method], overwrite: bool)
     """
     previous = report / COMPARE_JSON
     if previous.is_file() and not overwrite:
-        ran_on = json.loads(previous.read_text()).get("images")
+        ran_on = read_json(previous, "compare report").get("images")
         if ran_on != str(images.resolve()):
             raise ColmaskError(
                 f"{report} compares another image folder ({ran_on}); pass --overwrite "

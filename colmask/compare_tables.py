@@ -162,9 +162,9 @@ def grid_row(work: Path, gt: Path | None) -> dict[str, Any] | None:
 
 def camera_centres(model_dir: Path) -> dict[str, np.ndarray]:
     """Image name -> camera centre [3] of every posed image of a COLMAP model."""
-    import pycolmap
+    from colmask.sparse import read_model
 
-    model = pycolmap.Reconstruction(str(model_dir))
+    model = read_model(model_dir)
     return {im.name: np.asarray(im.projection_center()).ravel()
             for im in model.images.values() if im.has_pose}
 
@@ -175,9 +175,8 @@ def camera_alignment(model_dir: Path, ref_model_dir: Path) -> np.ndarray | None:
     The same robust fit as ``colmask eval sparse`` (threshold 2% of the reference
     scene extent); None with fewer than 3 images in common.
     """
-    import pycolmap
-
     from colmask.evaluation.sparse import RANSAC_THRESHOLD_REL, align, scene_extent
+    from colmask.sparse import read_model
 
     src_c, ref_c = camera_centres(model_dir), camera_centres(ref_model_dir)
     common = [n for n in ref_c if n in src_c]
@@ -185,7 +184,7 @@ def camera_alignment(model_dir: Path, ref_model_dir: Path) -> np.ndarray | None:
         return None
     src = np.array([src_c[n] for n in common])
     tgt = np.array([ref_c[n] for n in common])
-    extent = scene_extent(pycolmap.Reconstruction(str(ref_model_dir)), tgt)
+    extent = scene_extent(read_model(ref_model_dir), tgt)
     sim, _ = align(src, tgt, RANSAC_THRESHOLD_REL * max(extent, 1e-9))
     return np.asarray(sim.matrix())
 

@@ -113,15 +113,12 @@ def list_colmap_maps(stereo: Path) -> list[tuple[str, str]]:
 
 def image_sizes(workspace: Path) -> dict[str, tuple[int, int]]:
     """{image name: (width, height) px} from the workspace's sparse model (undistorted)."""
-    import pycolmap
+    from colmask.sparse import read_model  # sparse imports the stages that import this module
 
     sparse = workspace / "sparse"
     if not (sparse / "cameras.bin").is_file() and not (sparse / "cameras.txt").is_file():
         raise ColmaskError(f"no COLMAP model in {sparse} (expected an undistorted workspace)")
-    try:
-        rec = pycolmap.Reconstruction(str(sparse))
-    except Exception as exc:  # pycolmap raises RuntimeError/ValueError on bad models
-        raise ColmaskError(f"cannot read COLMAP model {sparse}: {exc}") from exc
+    rec = read_model(sparse)
     return {
         img.name: (rec.cameras[img.camera_id].width, rec.cameras[img.camera_id].height)
         for img in rec.images.values()

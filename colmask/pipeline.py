@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 from colmask import masks as mask_stage
+from colmask.binary_io import read_json
 from colmask.errors import ColmaskError
 from colmask.files import (
     INCOMPLETE,
@@ -100,7 +101,8 @@ SPEED_ONLY = ("device",)
 
 
 def _read_json(path: Path) -> dict:
-    return json.loads(path.read_text()) if path.is_file() else {}
+    """A report or record of an earlier run; a corrupt one is one ColmaskError naming it."""
+    return read_json(path, "run record") if path.is_file() else {}
 
 
 def _as_json(obj: Any) -> Any:

@@ -37,14 +37,15 @@ def overlay_figure(images: Path, masks: Path, out: Path, count: int = 4) -> Path
 def cloud_figure(cloud_ply: Path, model_dir: Path, out: Path) -> Path | None:
     """The fused cloud seen along its thinnest axis from the cameras' side."""
     import open3d as o3d
-    import pycolmap
+
+    from colmask.sparse import read_model
 
     cloud = o3d.io.read_point_cloud(str(cloud_ply))
     points = np.asarray(cloud.points)
     if len(points) < 10:
         return None
     colors = (np.asarray(cloud.colors) * 255).astype(np.uint8) if cloud.has_colors() else None
-    model = pycolmap.Reconstruction(str(model_dir))
+    model = read_model(model_dir)
     centres = np.array([im.projection_center() for im in model.images.values()])
     K, cam_from_world = figures.overview_view(points, viewer=centres.mean(axis=0))
     return figures.save_png(out, figures.render_cloud(points, colors, K, cam_from_world))

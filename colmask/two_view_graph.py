@@ -17,14 +17,13 @@ candidate pairs across it that verified times their weighted inlier ratio.
 
 from __future__ import annotations
 
-import sqlite3
 from contextlib import closing
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from colmask.colmap_db import pair_id_to_images
+from colmask.colmap_db import _connect, _database_errors, pair_id_to_images
 from colmask.errors import ColmaskError
 from colmask.files import write_image
 from colmask.images import natural_key
@@ -57,6 +56,15 @@ def _ratio(inliers: int, matches: int) -> float | None:
     return round(inliers / matches, 6) if matches else None
 
 
+def _check_rows(rows: list[tuple], table: str, database: Path, text_last: bool = False) -> None:
+    """Every value a non-negative integer (the last a string with ``text_last``)."""
+    for row in rows:
+        numbers = row[:-1] if text_last else row
+        if not all(type(v) is int and v >= 0 for v in numbers) or (
+                text_last and not isinstance(row[-1], str)):
+            raise ColmaskError(f"corrupt COLMAP database {database}: {table} row {row!r:.80}")
+
+
 def diagnose(database: str | Path, *, min_inliers: int = MIN_INLIERS) -> dict:
     """Table 4 of the paper for ``database``: graph size, connectivity, per-boundary edges.
 
@@ -71,14 +79,17 @@ def diagnose(database: str | Path, *, min_inliers: int = MIN_INLIERS) -> dict:
     fewer pairs can cross, so they alone would point at the first frame.
     """
     database = Path(database)
-    if not database.is_file():
-        raise ColmaskError(f"database not found: {database}")
-    with closing(sqlite3.connect(database)) as conn:
-        names = dict(conn.execute("SELECT image_id, name FROM images"))
-        raw = dict(conn.execute("SELECT pair_id, rows FROM matches"))
+    with closing(_connect(database)) as conn, _database_errors(database):
+        images = conn.execute("SELECT image_id, name FROM images").fetchall()
+        match_rows = conn.execute("SELECT pair_id, rows FROM matches").fetchall()
         geometries = conn.execute(
             "SELECT pair_id, rows, config FROM two_view_geometries"
         ).fetchall()
+    # sqlite keeps any value in any column: a damaged record can hold text, a blob or NULL
+    _check_rows(images, "images", database, text_last=True)
+    _check_rows(match_rows, "matches", database)
+    _check_rows(geometries, "two_view_geometries", database)
+    names, raw = dict(images), dict(match_rows)
     order = sorted(names, key=lambda i: natural_key(names[i]))
     position = {image_id: k for k, image_id in enumerate(order)}
     edges, inliers, matches = [], [], []

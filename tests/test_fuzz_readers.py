@@ -9,7 +9,8 @@ allocation beyond what the file size justifies (tracemalloc) fails.
 
 NaN/inf decisions (docs/reliability.md, "Fuzzed readers"):
 - per-pixel map payloads (COLMAP .bin, OpenMVS .dmap maps, APD .dmb) are data
-  and read bit-exactly; the readers are codecs, filter-depth passes them on;
+  and read bit-exactly; the readers are codecs, and fusion and filter-depth treat a
+  non-finite depth as none (tests/test_non_finite_depths.py);
 - geometry is refused: COLMAP model intrinsics, poses and points, .dmap K/R/C,
   APD camera files and pair scores, PLY vertex positions;
 - JSON reports accept NaN/Infinity (Python's json writes them);
@@ -40,6 +41,7 @@ from colmask.depth_maps import read_array, write_array
 from colmask.errors import ColmaskError
 from colmask.mask_files import read_mask, write_mask
 from colmask.sparse import read_model
+from colmask.two_view_graph import diagnose
 
 FUZZ = settings(
     max_examples=60, deadline=2000, derandomize=True,
@@ -396,6 +398,10 @@ def database(tmp_path_factory) -> tuple[Path, Path]:
     return root / "database.db", masks
 
 
+#: readers of a COLMAP database: (database, masks) -> anything
+DATABASE_READERS = [filter_matches, remove_masked_keypoints, lambda db, _: diagnose(db)]
+
+
 @settings(FUZZ, max_examples=40)
 @given(data=st.data())
 def test_database_files(database, tmp_path, data):
@@ -407,7 +413,7 @@ def test_database_files(database, tmp_path, data):
     if data.draw(st.booleans()) and len(base) > page:  # corrupt a whole page past the schema
         start = data.draw(st.integers(1, len(base) // page - 1)) * page
         blob = base[:start] + data.draw(st.binary(min_size=16, max_size=64)) + base[start + 64 :]
-    read = data.draw(st.sampled_from([filter_matches, remove_masked_keypoints]))
+    read = data.draw(st.sampled_from(DATABASE_READERS))
     check_reader(lambda p: read(p, masks), tmp_path / "database.db", blob)
 
 
@@ -439,8 +445,35 @@ def test_database_blobs(database, tmp_path, data):
                 st.sampled_from([np.nan, np.inf, -np.inf]))
             conn.execute(f"UPDATE {table} SET data = ? WHERE {key} = ?", (kp.tobytes(), target))
         conn.commit()
-    read = data.draw(st.sampled_from([filter_matches, remove_masked_keypoints]))
+    read = data.draw(st.sampled_from(DATABASE_READERS))
     check_reader(lambda p: read(p, masks), path, path.read_bytes())
+
+
+@settings(FUZZ, max_examples=40)
+@given(data=st.data())
+def test_database_values_the_graph_diagnosis_reads(database, tmp_path, data):
+    """sqlite keeps any value in any column: ids, counts and names of another type."""
+    db, _ = database
+    path = tmp_path / "database.db"
+    shutil.copyfile(db, path)
+    table, column, key = data.draw(st.sampled_from([
+        ("images", "image_id", "image_id"), ("images", "name", "image_id"),
+        ("matches", "pair_id", "pair_id"), ("matches", "rows", "pair_id"),
+        ("two_view_geometries", "pair_id", "pair_id"),
+        ("two_view_geometries", "rows", "pair_id"),
+        ("two_view_geometries", "config", "pair_id"),
+    ]))
+    value = data.draw(st.sampled_from([None, "x", b"\x00\x01", 1.5, -1, 2**62, 12]))
+    with closing(sqlite3.connect(path)) as conn:
+        keys = [k for (k,) in conn.execute(f"SELECT {key} FROM {table}")]
+        target = data.draw(st.sampled_from(keys))
+        try:
+            conn.execute(f"UPDATE {table} SET {column} = ? WHERE {key} = ?", (value, target))
+        except sqlite3.IntegrityError:  # a NULL or duplicate primary key / name
+            return
+        conn.commit()
+    result = check_reader(diagnose, path, path.read_bytes())
+    assert result is None or result["database_images"] >= 0
 
 
 # --- JSON: prompts.json, reports and manifests read back ----------------------------------------

@@ -85,8 +85,7 @@ def add_parser(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import json
-
+    from colmask.binary_io import read_json
     from colmask.compare import COMPARE_JSON, compare
     from colmask.pipeline import RunOptions
 
@@ -100,7 +99,7 @@ def run(args: argparse.Namespace) -> int:
         segmenter_options=parse_segmenter_options(args.option), tolerances=args.tolerances,
         overwrite=args.overwrite,
     )
-    summary = json.loads((report / COMPARE_JSON).read_text())
+    summary = read_json(report / COMPARE_JSON, "compare report")
     for method in summary["methods"]:
         reason = f": {method['reason']}" if method["reason"] else ""
         print(f"{method['label']:<24} {method['status']}{reason}")

@@ -36,10 +36,9 @@ def _load(path: Path, what: str) -> pycolmap.Reconstruction:
     path = Path(path)
     if not (path / "cameras.bin").is_file() and not (path / "cameras.txt").is_file():
         raise ColmaskError(f"{what} model not found: {path} (no cameras.bin / cameras.txt)")
-    try:
-        return pycolmap.Reconstruction(str(path))
-    except Exception as exc:  # pycolmap raises plain RuntimeError/ValueError on bad files
-        raise ColmaskError(f"cannot read {what} model {path}: {exc}") from exc
+    from colmask.sparse import read_model
+
+    return read_model(path)
 
 
 def _poses(model: pycolmap.Reconstruction) -> dict[str, tuple[np.ndarray, np.ndarray]]:

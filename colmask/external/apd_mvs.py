@@ -68,13 +68,10 @@ def export_apd_input(
 
     ``depth_range`` (m) replaces every image's range from its sparse points.
     """
-    import pycolmap
+    from colmask.sparse import read_model
 
     sparse = workspace / "sparse"
-    try:
-        rec = pycolmap.Reconstruction(str(sparse))
-    except Exception as exc:  # pycolmap raises RuntimeError/ValueError on bad models
-        raise ColmaskError(f"cannot read COLMAP model {sparse}: {exc}") from exc
+    rec = read_model(sparse)
     images = sorted(rec.images.values(), key=lambda im: im.name)
     if len(images) < 2:
         raise ColmaskError(f"APD-MVS needs at least 2 images; {sparse} has {len(images)}")

@@ -30,6 +30,18 @@ def require_cuda_pycolmap():
     return pycolmap
 
 
+def write_patch_match_config(workspace: Path) -> Path:
+    """``stereo/patch-match.cfg`` with COLMAP's automatic sources for every image, unless
+    there is one: image_undistorter writes it, other workspaces may lack it."""
+    from colmask.sparse import read_model
+
+    config = workspace / "stereo" / "patch-match.cfg"
+    if not config.is_file():
+        names = sorted(im.name for im in read_model(workspace / "sparse").images.values())
+        write_text(config, "".join(f"{n}\n__auto__, 20\n" for n in names))
+    return config
+
+
 class ColmapPatchMatchBackend(MVSBackend):
     """pycolmap.patch_match_stereo (CUDA), geometric maps, then colmask's mask filter."""
 
@@ -58,11 +70,7 @@ class ColmapPatchMatchBackend(MVSBackend):
             if not hasattr(options, key):
                 raise ColmaskError(f"unknown COLMAP PatchMatch option {key!r}")
             setattr(options, key, value)
-        config = workspace / "stereo" / "patch-match.cfg"
-        if not config.is_file():  # image_undistorter writes it; other workspaces may lack it
-            rec = pycolmap.Reconstruction(str(workspace / "sparse"))
-            names = sorted(im.name for im in rec.images.values())
-            write_text(config, "".join(f"{n}\n__auto__, 20\n" for n in names))
+        write_patch_match_config(workspace)
         try:
             pycolmap.patch_match_stereo(workspace, workspace_format="COLMAP", options=options)
         except Exception as exc:  # pycolmap raises ValueError/RuntimeError from C++ checks

@@ -123,7 +123,7 @@ class OpenMVSBackend(MVSBackend):
             raise TypeError(f"MVS backend 'openmvs': {exc}") from exc
 
     def run(self, workspace: Path, masks_dir: Path | None = None) -> Path:
-        import pycolmap
+        from colmask.sparse import read_model
 
         workspace = Path(workspace)
         interface = _binary(self.options, "InterfaceCOLMAP")
@@ -133,7 +133,7 @@ class OpenMVSBackend(MVSBackend):
             shutil.rmtree(work)
         colmap_dir = work / "colmap"
         (colmap_dir / "sparse").mkdir(parents=True)
-        rec = pycolmap.Reconstruction(str(workspace / "sparse"))
+        rec = read_model(workspace / "sparse")
         rec.write_text(str(colmap_dir / "sparse"))
         os.symlink((workspace / "images").resolve(), colmap_dir / "images", True)
         names = sorted(im.name for im in rec.images.values())

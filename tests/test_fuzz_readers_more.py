@@ -1,0 +1,165 @@
+"""The callers of the hardened readers: every place that reads a COLMAP model or a JSON
+file an earlier run (or the user) wrote goes through them, so a corrupt one there is
+one ColmaskError naming the file too.
+
+tests/test_fuzz_readers.py fuzzes the readers themselves (``sparse.read_model``,
+``binary_io.read_json``, the database readers); here each caller gets the corruptions
+that got past it before: a truncated or NaN-holding binary model that pycolmap reads
+without a word, and JSON that is no object or no JSON at all.
+"""
+
+from __future__ import annotations
+
+import shutil
+import struct
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from fakes import stand_in
+from fakes.scenes import build_plane_workspace
+
+from colmask import compare, compare_tables, depth_filters, pipeline, run_report
+from colmask.dense.ply import write_ply
+from colmask.errors import ColmaskError
+from colmask.evaluation.sparse import evaluate
+from colmask.external.apd_mvs import export_apd_input
+from colmask.external.colmap_pm import write_patch_match_config
+from colmask.external.openmvs import OpenMVSBackend
+from colmask.files import INCOMPLETE
+from colmask.pipeline import RunOptions
+
+
+@pytest.fixture(scope="module")
+def plane(tmp_path_factory):
+    return build_plane_workspace(tmp_path_factory.mktemp("plane"))
+
+
+def _one_line_naming(exc: pytest.ExceptionInfo, name: str) -> None:
+    message = str(exc.value)
+    assert "\n" not in message, message
+    assert name in message, message
+
+
+# --- COLMAP models --------------------------------------------------------------------------
+
+
+def _truncated(sparse: Path) -> str:
+    """cameras.bin cut inside its first camera's parameters: pycolmap reads it anyway."""
+    path = sparse / "cameras.bin"
+    path.write_bytes(path.read_bytes()[:40])
+    return "cameras.bin"
+
+
+def _nan_focal(sparse: Path) -> str:
+    """A NaN focal length: pycolmap reads it, and every projection after it is NaN."""
+    path = sparse / "cameras.bin"
+    blob = bytearray(path.read_bytes())
+    struct.pack_into("<d", blob, 8 + 24, float("nan"))  # count, then id/model/w/h, then fx
+    path.write_bytes(bytes(blob))
+    return "camera 1"
+
+
+def _cloud(folder: Path) -> Path:
+    xyz = np.random.default_rng(0).random((20, 3)).astype(np.float32)
+    return write_ply(folder / "cloud.ply", xyz, np.zeros_like(xyz), np.zeros((20, 3), np.uint8))
+
+
+def _openmvs(ws: Path, tmp: Path):
+    folder = tmp / "openmvs-bin"
+    for tool in ("InterfaceCOLMAP", "DensifyPointCloud"):
+        stand_in(folder, "fake_openmvs.py", tool)
+    return OpenMVSBackend(openmvs_bin=str(folder)).run(ws)
+
+
+def _patch_match_cfg(ws: Path, tmp: Path):
+    (ws / "stereo" / "patch-match.cfg").unlink(missing_ok=True)
+    return write_patch_match_config(ws)
+
+
+#: every reader of a COLMAP model outside colmask.sparse: (workspace, tmp) -> anything
+MODEL_READERS = {
+    "filter-depth image sizes": lambda ws, tmp: depth_filters.image_sizes(ws),
+    "eval sparse": lambda ws, tmp: evaluate(ws / "sparse", ws / "sparse"),
+    "apd-mvs input": lambda ws, tmp: export_apd_input(ws, tmp / "apd"),
+    "colmap patch-match.cfg": _patch_match_cfg,
+    "openmvs": _openmvs,
+    "compare camera centres": lambda ws, tmp: compare_tables.camera_centres(ws / "sparse"),
+    "compare alignment": lambda ws, tmp: compare_tables.camera_alignment(ws / "sparse",
+                                                                         ws / "sparse"),
+    "run report cloud figure": lambda ws, tmp: run_report.cloud_figure(
+        _cloud(tmp), ws / "sparse", tmp / "cloud.png"),
+}
+
+
+@pytest.mark.parametrize("corrupt", [_truncated, _nan_focal], ids=["truncated", "nan"])
+@pytest.mark.parametrize("reader", sorted(MODEL_READERS))
+def test_every_model_reader_refuses_a_corrupt_model_naming_it(plane, tmp_path, reader,
+                                                              corrupt):
+    ws = tmp_path / "dense"
+    shutil.copytree(plane.workspace, ws, symlinks=True)
+    named = corrupt(ws / "sparse")
+    with pytest.raises(ColmaskError) as exc:
+        MODEL_READERS[reader](ws, tmp_path)
+    _one_line_naming(exc, named)
+    assert str(ws / "sparse") in str(exc.value)
+
+
+# --- JSON an earlier run wrote --------------------------------------------------------------
+
+#: not JSON, not UTF-8, nested past the parser's stack, or not an object
+CORRUPT_JSON = [b"", b"{", b"[]", b"\xff\xfe{}", b"[" * 100000]
+
+
+@pytest.fixture
+def images(tmp_path) -> Path:
+    folder = tmp_path / "images"
+    folder.mkdir()
+    for i in range(3):
+        cv2.imwrite(str(folder / f"f{i}.png"), np.full((24, 32, 3), 40 * i, np.uint8))
+    return folder
+
+
+@pytest.mark.parametrize("blob", CORRUPT_JSON, ids=range(len(CORRUPT_JSON)))
+def test_run_refuses_a_corrupt_run_report(images, tmp_path, blob):
+    work = tmp_path / "work"
+    work.mkdir()
+    (work / pipeline.RUN_REPORT).write_bytes(blob)
+    with pytest.raises(ColmaskError) as exc:
+        pipeline.run(images, work, RunOptions(segmenter="none"))
+    _one_line_naming(exc, pipeline.RUN_REPORT)
+
+
+@pytest.mark.parametrize("blob", CORRUPT_JSON, ids=range(len(CORRUPT_JSON)))
+def test_run_refuses_a_corrupt_state_record(images, tmp_path, blob):
+    work = tmp_path / "work"
+    work.mkdir()
+    (work / INCOMPLETE).touch()  # an interrupted run: resumed from its record
+    (work / pipeline.RUN_STATE).write_bytes(blob)
+    with pytest.raises(ColmaskError) as exc:
+        pipeline.run(images, work, RunOptions(segmenter="none"))
+    _one_line_naming(exc, pipeline.RUN_STATE)
+
+
+@pytest.mark.parametrize("blob", [*CORRUPT_JSON, b'{"options": [1, 2]}'],
+                         ids=range(len(CORRUPT_JSON) + 1))
+def test_compare_refuses_a_corrupt_run_report_of_a_method(tmp_path, blob):
+    work = tmp_path / "methods" / "none"
+    work.mkdir(parents=True)
+    (work / pipeline.RUN_REPORT).write_bytes(blob)
+    method = compare.Method("none", RunOptions(segmenter="none"))
+    with pytest.raises(ColmaskError) as exc:
+        compare.method_state(work, method)
+    _one_line_naming(exc, pipeline.RUN_REPORT)
+
+
+@pytest.mark.parametrize("blob", CORRUPT_JSON, ids=range(len(CORRUPT_JSON)))
+def test_compare_refuses_a_corrupt_earlier_report(images, tmp_path, blob):
+    report = tmp_path / "report"
+    report.mkdir()
+    (report / compare.COMPARE_JSON).write_bytes(blob)
+    with pytest.raises(ColmaskError) as exc:
+        compare.compare(images, report, ["none"])
+    _one_line_naming(exc, compare.COMPARE_JSON)
+    assert not (report / INCOMPLETE).exists()  # refused before anything was touched
