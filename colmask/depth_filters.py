@@ -2,8 +2,9 @@
 
 ``colmask filter-depth DENSE --masks DIR -o OUT [--format colmap|openmvs]``
 zeroes every depth, normal (and, for OpenMVS, confidence) value whose pixel is
-0 in the image's validity mask, writes the copies under OUT, and writes the
-masks the fusion tool needs to exclude the same pixels:
+0 in the image's validity mask or whose depth is not finite (NaN, inf), writes
+the copies under OUT, and writes the masks the fusion tool needs to exclude the
+same masked pixels:
 
 - ``colmap``: DENSE is an undistorted workspace (``images/``, ``sparse/``,
   ``stereo/``). OUT becomes a workspace ``colmap stereo_fusion`` can read:
@@ -44,6 +45,12 @@ UNDISTORT_HINT = (
     "masks must be in the undistorted frame at the undistorted image size "
     "(colmask undistort-masks, or the masks colmask sfm writes to WORK/dense/masks)"
 )
+
+
+def _non_finite(depth: np.ndarray) -> np.ndarray:
+    """NaN and +-inf depths [H x W] bool: no depth, zeroed like a masked one. A map is data
+    (read bit for bit), but +inf would pass the fusion tools' ``depth > 0`` as a valid depth."""
+    return ~np.isfinite(depth)
 
 
 # --- masks at depth-map resolution -----------------------------------------------------------
@@ -166,7 +173,7 @@ def mask_colmap_maps(
     # pass 1 checks every file, pass 2 writes: a bad input never leaves a half-filtered workspace
     for write in (False, True):
         fusion_sizes: dict[str, tuple[int, int]] = {}
-        total = zeroed = 0
+        total = zeroed = non_finite = 0
         for name, kind in maps:
             depth, normal = _read_pair(stereo, name, kind, sizes[name])
             depth_size = (depth.shape[1], depth.shape[0])
@@ -179,11 +186,12 @@ def mask_colmap_maps(
             if not write:
                 continue
             valid = mask_to_depth_size(image_valid, depth_size, rule="centre")
-            invalid = ~valid
-            zeroed += int(np.count_nonzero(invalid & (depth > 0)))
-            total += int(np.count_nonzero(depth > 0))
-            depth[invalid] = 0.0
-            normal[invalid] = 0.0
+            invalid, bad = ~valid, _non_finite(depth)
+            zeroed += int(np.count_nonzero(invalid & (depth > 0) & ~bad))
+            total += int(np.count_nonzero((depth > 0) & ~bad))
+            non_finite += int(np.count_nonzero(bad))
+            depth[invalid | bad] = 0.0
+            normal[invalid | bad] = 0.0
             write_array(stereo_out / "depth_maps" / f"{name}.{kind}.bin", depth)
             write_array(stereo_out / "normal_maps" / f"{name}.{kind}.bin", normal)
             if fusion_masks is not None:
@@ -193,6 +201,7 @@ def mask_colmap_maps(
         "maps": len(maps),
         "valid_depths_before": total,
         "depths_zeroed": zeroed,
+        "non_finite_depths_zeroed": non_finite,
     }
 
 
@@ -292,16 +301,18 @@ class OpenMVSDepthFilter(DepthFilter):
                     f"images {basenames[mask_name]} and {data.image_path} both map to OpenMVS "
                     f"mask {mask_name}; rename one"
                 )
-        total = zeroed = 0
+        total = zeroed = non_finite = 0
         for path in dmaps:
             data = read_dmap(path)
             valid_image = read_validity(
                 _openmvs_mask_path(masks_dir, data.image_path), data.image_size
             )
             valid = mask_to_depth_size(valid_image, data.depth_size, rule="opencv")
-            invalid = ~valid
-            zeroed += int(np.count_nonzero(invalid & (data.depth > 0)))
-            total += int(np.count_nonzero(data.depth > 0))
+            bad = _non_finite(data.depth)
+            invalid = ~valid | bad
+            zeroed += int(np.count_nonzero(~valid & (data.depth > 0) & ~bad))
+            total += int(np.count_nonzero((data.depth > 0) & ~bad))
+            non_finite += int(np.count_nonzero(bad))
             data.depth[invalid] = 0.0
             if data.normal is not None:
                 data.normal[invalid] = 0.0
@@ -311,7 +322,7 @@ class OpenMVSDepthFilter(DepthFilter):
             mask_name = openmvs_mask_name(PurePosixPath(data.image_path.replace("\\", "/")).name)
             write_mask(out / "masks" / mask_name, valid_image)
         self.stats = {"images": len(dmaps), "maps": len(dmaps), "valid_depths_before": total,
-                      "depths_zeroed": zeroed}
+                      "depths_zeroed": zeroed, "non_finite_depths_zeroed": non_finite}
         return out
 
 

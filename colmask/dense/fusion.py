@@ -14,6 +14,9 @@ supporting source pixels (APD-MVS); its position and normal are the
 reference pixel's (APD-MVS), or with ``average`` the mean over the same
 pixels (ACMM's fusion; docs/dense.md, "Averaged points").
 
+A depth is valid where it is finite and > 0: NaN and +inf depths (a map is
+data, read bit for bit) are neither reference nor support.
+
 Beside the PLY, ``<cloud>.ref.npz`` records each point's reference pixel
 (``image`` index into ``names``, ``xy`` at depth-map resolution, ``map_size``
 and ``image_size`` per image as (w, h)): which image pixel a point came
@@ -76,6 +79,8 @@ class _Maps:
         self.view, self._ws = view, ws
         self._rgb: np.ndarray | None = None
         self.depth = read_array(depth_map_path(ws.root, view.name, kind))
+        # +inf passes every `depth > 0` below: a non-finite depth is no depth, as 0 is
+        self.depth[~np.isfinite(self.depth)] = 0.0
         h, w = self.depth.shape
         normal = read_array(normal_map_path(ws.root, view.name, kind))
         if normal.shape != (h, w, 3):
