@@ -54,6 +54,16 @@ class Method:
         return re.sub(r"[^a-z0-9]+", "-", self.label.lower()).strip("-") or "method"
 
 
+def _takes_device(name: str) -> bool:
+    """Whether segmenter ``name`` runs a model, i.e. takes a ``device`` option."""
+    from colmask.masks import segmenter_accepts
+
+    if name == GT:
+        return False
+    accepted = segmenter_accepts(name)
+    return accepted is None or "device" in accepted
+
+
 def _segmenter(name: str, gt: Path | None, extra: dict[str, dict[str, Any]]) -> dict[str, Any]:
     """RunOptions fields for segmenter ``name``; an unknown one lists the installed ones."""
     if name == GT:
@@ -74,19 +84,31 @@ def plan(
     gt: Path | None = None,
     ablation: str | None = None,
     segmenter_options: dict[str, dict[str, Any]] | None = None,
+    device: str | None = None,
 ) -> list[Method]:
     """The methods to run: one per segmenter, or the ablation's conditions per segmenter.
 
-    ``base`` holds the settings every method shares; ``segmenter_options`` maps a
-    segmenter name to its own options (e.g. a checkpoint).
+    ``base`` holds the settings every method shares (``base.device`` is the MVS
+    stage's); ``segmenter_options`` maps a segmenter name to its own options (e.g. a
+    checkpoint); ``device`` goes to every segmenter that runs a model (one that takes a
+    ``device`` option), unless its own options name one.
     """
-    extra = segmenter_options or {}
+    extra = {name: dict(opts) for name, opts in (segmenter_options or {}).items()}
     names = list(dict.fromkeys(s.strip() for s in segmenters if s.strip()))
     if not names:
         raise ColmaskError("--segmenters needs at least one name, e.g. none,geometry")
+    if device is not None:
+        takers = [name for name in names if _takes_device(name)]
+        if not takers:
+            raise ColmaskError(
+                f"--device is for segmenters that run a model and none of {', '.join(names)} "
+                "does; the MVS stage's device is --mvs-device"
+            )
+        for name in takers:
+            extra.setdefault(name, {}).setdefault("device", device)
     if ablation is not None and ablation not in ABLATIONS:
         raise ColmaskError(f"unknown ablation {ablation!r}; valid: {', '.join(ABLATIONS)}")
-    unused = set(extra) - set(names)
+    unused = set(segmenter_options or {}) - set(names)
     if unused:
         raise ColmaskError(
             f"options given for segmenter(s) not compared: {', '.join(sorted(unused))}"
@@ -122,6 +144,16 @@ def _as_json(options: RunOptions) -> dict[str, Any]:
     return json.loads(json.dumps(vars(options), default=str))
 
 
+def _without_speed_options(options: dict[str, Any]) -> dict[str, Any]:
+    """``options`` less those that change only how fast a method runs (the MVS and the
+    segmenter's device, pipeline.SPEED_ONLY): a rerun on another device reuses a method."""
+    out = {k: v for k, v in options.items() if k not in pipeline.SPEED_ONLY}
+    if isinstance(out.get("segmenter_options"), dict):
+        seg = {k: v for k, v in out["segmenter_options"].items() if k not in pipeline.SPEED_ONLY}
+        out["segmenter_options"] = seg or None
+    return out
+
+
 def method_state(work: Path, method: Method) -> str:
     """``"new"``, ``"partial"`` (an interrupted or failed run to resume) or ``"finished"``.
 
@@ -137,7 +169,7 @@ def method_state(work: Path, method: Method) -> str:
     ran = read_json(report_path, "run report").get("options", {})
     if not isinstance(ran, dict):
         raise ColmaskError(f"corrupt run report {report_path}: options is not an object")
-    wanted = _as_json(method.options)
+    ran, wanted = _without_speed_options(ran), _without_speed_options(_as_json(method.options))
     differ = sorted(k for k in wanted if ran.get(k) != wanted[k])
     if differ:
         key = differ[0]
@@ -210,13 +242,15 @@ def compare(
     ablation: str | None = None,
     base: RunOptions | None = None,
     segmenter_options: dict[str, dict[str, Any]] | None = None,
+    device: str | None = None,
     tolerances: tuple[float, ...] | None = None,
     overwrite: bool = False,
 ) -> Path:
     """Run every method, evaluate, draw and write ``REPORT``; returns ``report``.
 
-    ``tolerances`` (m, ground-truth units) for the dense table; None = the
-    evaluation's defaults.
+    ``device``: the segmenters' (those that run a model; :func:`plan`), the MVS
+    stage's is ``base.device``. ``tolerances`` (m, ground-truth units) for the dense
+    table; None = the evaluation's defaults.
     """
     from colmask import compare_report
 
@@ -227,7 +261,7 @@ def compare(
     if gt is not None and not gt.is_dir():
         raise ColmaskError(f"ground-truth folder not found: {gt}")
     methods = plan(segmenters, base or RunOptions(), gt=gt, ablation=ablation,
-                   segmenter_options=segmenter_options)
+                   segmenter_options=segmenter_options, device=device)
     report = _prepare(Path(report), images, methods, overwrite)
     statuses = run_methods(images, report, methods)
     summary = {

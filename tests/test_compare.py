@@ -535,6 +535,73 @@ def test_dense_table_counts_floaters_against_the_no_mask_run(tmp_path, images, g
     assert "clouds_local.png" not in text  # no meta.json: no hook position to crop around
 
 
+# ---------------------------------------------------------------- devices
+
+
+class ModelSegmenter(Segmenter):
+    """Stands for a segmenter that runs a model: it takes a device."""
+
+    name = "test-model"
+
+    def __init__(self, *, device: str = "cpu") -> None:
+        self.device = device
+
+    def segment(self, sequence):
+        return iter(())
+
+
+def test_cli_mvs_device_and_segmenter_device_are_separate_flags(tmp_path):
+    from colmask.cli import build_parser
+    from colmask.cli.compare import base_options
+
+    parse = build_parser().parse_args
+    cmd = ["compare", str(tmp_path), "-o", str(tmp_path / "r"), "--segmenters", "none"]
+    mvs = parse([*cmd, "--mvs-device", "cuda:1"])
+    assert base_options(mvs).device == "cuda:1" and mvs.device is None
+    seg = parse([*cmd, "--device", "cuda"])
+    assert base_options(seg).device == "cpu" and seg.device == "cuda"
+
+
+def test_device_goes_to_the_segmenters_that_run_a_model(gt):
+    with _registered(_Plugin(ModelSegmenter)):
+        methods = compare.plan(["none", "test-model", "gt"], RunOptions(device="cuda:1"), gt=gt,
+                               device="cuda")
+        by_label = {m.label: m.options for m in methods}
+        assert by_label["test-model"].segmenter_options == {"device": "cuda"}
+        assert by_label["none"].segmenter_options is None  # runs no model: no device
+        assert "device" not in by_label["gt"].segmenter_options
+        assert {o.device for o in by_label.values()} == {"cuda:1"}  # the MVS device, shared
+        # a segmenter's own device option wins over --device
+        own = compare.plan(["test-model"], RunOptions(), device="cuda",
+                           segmenter_options={"test-model": {"device": "cuda:2"}})
+        assert own[0].options.segmenter_options == {"device": "cuda:2"}
+
+
+def test_device_without_a_segmenter_that_runs_a_model_names_mvs_device(tmp_path, images,
+                                                                      capsys):
+    with pytest.raises(ColmaskError, match="--mvs-device"):
+        compare.plan(["none", "geometry"], RunOptions(), device="cuda")
+    from colmask.cli import main
+
+    report = tmp_path / "r"
+    code = main(["compare", str(images), "-o", str(report), "--segmenters", "none",
+                 "--device", "cuda"])
+    err = capsys.readouterr().err
+    assert code == 2 and "--mvs-device" in err and err.count("\n") == 1
+    assert not report.exists()  # refused before any work
+
+
+def test_a_finished_method_is_reused_on_another_device(tmp_path):
+    """The devices change how fast a method runs, not what it writes (pipeline.SPEED_ONLY)."""
+    with _registered(_Plugin(ModelSegmenter)):
+        method = compare.Method("test-model", RunOptions(
+            segmenter="test-model", segmenter_options={"device": "cpu"}))
+        work = _method_folder(tmp_path / "m", method.options, occluder=np.zeros((H, W), bool))
+        other = compare.Method("test-model", replace(
+            method.options, device="cuda", segmenter_options={"device": "cuda"}))
+        assert compare.method_state(work, other) == "finished"
+
+
 # ---------------------------------------------------------------- command line
 
 

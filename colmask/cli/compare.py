@@ -69,7 +69,15 @@ def add_parser(subparsers) -> None:
         "--mvs-preset", default="paper", help="MVS preset: paper (Table A1) or fast"
     )
     parser.add_argument("--backend", default="patchmatch", help="MVS backend (default: patchmatch)")
-    parser.add_argument("--device", default="cpu", help="cpu or cuda, for the MVS backend")
+    parser.add_argument(
+        "--mvs-device", default="cpu",
+        help="cpu, cuda or cuda:N, for the MVS backend (default: cpu; --device is the "
+        "segmenters')",
+    )
+    parser.add_argument(
+        "--device", help="cpu or cuda, for every compared segmenter that runs a model "
+        "(SEGMENTER:device=... in --option overrides it for one)",
+    )
     parser.add_argument("--camera-model", help="COLMAP camera model (default: the preset's)")
     parser.add_argument("--camera-params", help="intrinsics, px, e.g. 'fx,fy,cx,cy'")
     add_mask_margin(parser)
@@ -84,20 +92,25 @@ def add_parser(subparsers) -> None:
     parser.set_defaults(func=run)
 
 
+def base_options(args: argparse.Namespace):
+    """The RunOptions every compared method shares; ``device`` is the MVS stage's."""
+    from colmask.pipeline import RunOptions
+
+    return RunOptions(
+        mask_preset=args.mask_preset, sfm_preset=args.sfm_preset, mvs_preset=args.mvs_preset,
+        backend=args.backend, device=args.mvs_device, camera_model=args.camera_model,
+        camera_params=args.camera_params, mask_margin=args.mask_margin,
+    )
+
+
 def run(args: argparse.Namespace) -> int:
     from colmask.binary_io import read_json
     from colmask.compare import COMPARE_JSON, compare
-    from colmask.pipeline import RunOptions
 
-    base = RunOptions(
-        mask_preset=args.mask_preset, sfm_preset=args.sfm_preset, mvs_preset=args.mvs_preset,
-        backend=args.backend, device=args.device, camera_model=args.camera_model,
-        camera_params=args.camera_params, mask_margin=args.mask_margin,
-    )
     report = compare(
-        args.images, args.out, args.segmenters, gt=args.gt, ablation=args.ablation, base=base,
-        segmenter_options=parse_segmenter_options(args.option), tolerances=args.tolerances,
-        overwrite=args.overwrite,
+        args.images, args.out, args.segmenters, gt=args.gt, ablation=args.ablation,
+        base=base_options(args), segmenter_options=parse_segmenter_options(args.option),
+        device=args.device, tolerances=args.tolerances, overwrite=args.overwrite,
     )
     summary = read_json(report / COMPARE_JSON, "compare report")
     for method in summary["methods"]:
