@@ -13,7 +13,7 @@ from colmask import plugins
 from colmask.evaluation.masks import confusion, evaluate
 from colmask.images import list_images
 from colmask.segmenters._parallax import Step
-from colmask.segmenters.geometry import GeometrySegmenter
+from colmask.segmenters.geometry import GeometrySegmenter, GeometryWarning
 
 H, W = 240, 320
 PATCH = (90, 150, 130, 200)  # y0, y1, x0, x1
@@ -286,3 +286,41 @@ def test_a_photo_set_without_occluders_gets_almost_no_mask(shared_data, tmp_path
     assert seg.report()["warnings"].get("abstained", 0) >= 2
     assert all("motion_model_unfit" in r.info["abstained"] for r in results
                if r.info.get("abstained"))
+
+
+def _warnings_of(sequence) -> list[str]:
+    import warnings
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        results = list(GeometrySegmenter().segment(sequence))
+    assert len(results) == len(sequence)
+    return [str(w.message) for w in caught if issubclass(w.category, GeometryWarning)]
+
+
+def test_bad_sequences_each_get_one_line_saying_so(tmp_path):
+    """Too short, a parked camera, featureless frames, shuffled frames: a one-line warning
+    each; a good sequence gets none."""
+    good, _ = write_sequence(tmp_path / "good", 8)
+    assert _warnings_of(good) == []
+    short, _ = write_sequence(tmp_path / "short", 3)
+    assert any("only 3 images" in w for w in _warnings_of(short))
+    parked = tmp_path / "parked"
+    parked.mkdir()
+    frame = cv2.imread(str(sorted((tmp_path / "good").glob("*.png"))[0]))
+    for t in range(6):
+        cv2.imwrite(str(parked / f"f{t:02d}.png"), frame)
+    assert any("barely moves" in w for w in _warnings_of(list_images(parked)))
+    flat = tmp_path / "flat"
+    flat.mkdir()
+    for t in range(6):
+        cv2.imwrite(str(flat / f"f{t:02d}.png"), np.full((H, W, 3), 90 + t, np.uint8))
+    assert any("do not match" in w for w in _warnings_of(list_images(flat)))
+    shuffled = tmp_path / "shuffled"
+    shuffled.mkdir()
+    order = [0, 6, 1, 5, 2, 7, 3, 8, 4, 9]
+    ten, _ = write_sequence(tmp_path / "ten", 10)
+    for t, k in enumerate(order):
+        frame = cv2.imread(str(tmp_path / "ten" / ten.names[k]))
+        cv2.imwrite(str(shuffled / f"f{t:02d}.png"), frame)
+    assert any("temporal order" in w for w in _warnings_of(list_images(shuffled)))

@@ -71,6 +71,7 @@ class GeometryOptions:
     still_box: int = 3  # px, residual window of the stillness test
     still_slack: int = 3  # px, occluder sway between compared frames that still counts as still
     still_contrast: float = 25.0  # RGB-sum residual gap that makes a pixel fully "still"
+    still_top: float = 0.5  # share of the comparisons (after the largest) a still score averages
     scene_fit: float = 10.0  # RGB-sum residual under which the scene's motion fits a pixel
     scene_slack: int = 1  # px, tolerance of that scene test (tight: a pixel beside a cable)
     scene_veto: float = 0.1  # scene score above which a pixel is never occluder (1 = off)
@@ -78,13 +79,13 @@ class GeometryOptions:
     parallax_min_motion: float = 0.75  # share of H's motion a match must move to shape the field
     #: the field is fitted only where H explains fewer of the epipolar inliers than this: a
     #: near-planar scene (a crane camera over the ground) keeps H alone
-    parallax_planar: float = 0.8
+    parallax_planar: float = 0.6
     still_self_test: bool = False  # no stillness where the patch looks alike moved (not taken)
     flow_inside: bool = True  # no flow evidence where the scene's motion leaves the other frame
     flow_texture: float = 1.0  # grey levels / px, 9 px mean gradient under which flow is blind
     #: an image abstains (border-only mask) when the scene's motion explains less than this
     #: share of its textured pixels in a neighbour (do no harm: docs/masks.md, "Abstention")
-    min_scene_explained: float = 0.5
+    min_scene_explained: float = 0.65
     anomaly_threshold: float = 0.35  # combined anomaly above which a pixel seeds a region ...
     grow_threshold: float = 0.12  # ... which grows over connected pixels above this
     blur_sigma: float = 1.0  # px, smoothing of the anomaly map before thresholding
@@ -156,6 +157,7 @@ class GeometrySegmenter(Segmenter):
         self.warnings: Counter[str] = Counter()
         self.pairs: Counter[str] = Counter()
         self.comparisons: Counter[str] = Counter()  # stillness comparisons used / rejected
+        self._drift: list[np.ndarray] = []  # the scene's motion at the centre, step by step
 
     # --- the stream ------------------------------------------------------------------------
 
@@ -172,6 +174,7 @@ class GeometrySegmenter(Segmenter):
         self._borders: dict[int, np.ndarray] = {}
         self._steps: dict[tuple[int, int], _parallax.Step] = {}  # scene motion a -> b = a +- 1
         self._identity = _parallax.identity(self._work)
+        self._drift = []
         lag = max(o.still_offsets, 1) if o.stationary_cue else 1
         pending: list[ImagePrompts] = []
         waiting: list[Segmentation] = []  # frames before the first usable mask
@@ -223,6 +226,18 @@ class GeometrySegmenter(Segmenter):
                 "no overlap, or frames out of temporal order): masks there are propagated "
                 "or border-only"
             )
+        if 2 <= n <= self.options.still_offsets:
+            said.append(
+                f"only {n} images: the stillness test wants {self.options.still_offsets} "
+                "neighbours on each side of a frame, and its masks are weaker with fewer"
+            )
+        reversals = _reversals(self._drift, self._prompt_options.min_dominant_motion * self._scale)
+        if reversals is not None and reversals > 1 / 3:
+            said.append(
+                f"the camera's motion reverses at {reversals:.0%} of the frames: are the "
+                "images in temporal order? (names are sorted; a shuffled sequence defeats "
+                "the temporal tests)"
+            )
         if self.comparisons.get("static") and not self.comparisons.get("used"):
             said.append(
                 "the camera barely moves between frames: an occluder that rides with it "
@@ -241,7 +256,10 @@ class GeometrySegmenter(Segmenter):
         for pair in prompts.pairs:
             self.pairs[pair_status(prompts, pair.other)] += pair.other > prompts.index
             if pair.ok and pair.H_this_to_other is not None:
-                self._steps[(prompts.index, pair.other)] = self._scene_step(pair)
+                step = self._scene_step(pair)
+                self._steps[(prompts.index, pair.other)] = step
+                if pair.other == prompts.index + 1:
+                    self._drift.append(_centre_motion(step.H, self._work))
         for key in prompts.info.get("warnings", []):
             self.warnings[key.split(": ")[-1]] += 1
 
@@ -255,10 +273,10 @@ class GeometrySegmenter(Segmenter):
         predicted = np.linalg.norm(cv2.perspectiveTransform(
             this[None].astype(np.float64), H)[0] - this, axis=1) if len(this) else np.zeros(0)
         moved = np.linalg.norm(other - this, axis=1)
-        stationary = (predicted >= po.min_dominant_motion * s) & (
-            moved < self.options.parallax_min_motion * predicted
-        )
-        scene = pair.inlier & ~stationary
+        # matches that move much less than H predicts are the occluder candidates (a rig
+        # riding with the camera): they never shape the scene's field, at any camera speed
+        lagging = moved < self.options.parallax_min_motion * predicted
+        scene = pair.inlier & ~lagging
         h_fits = np.linalg.norm(cv2.perspectiveTransform(this[None].astype(np.float64), H)[0]
                                 - other, axis=1) <= po.ransac_threshold * s if len(this) else []
         if not pair.inlier.any() or np.mean(h_fits[pair.inlier]) >= self.options.parallax_planar:
@@ -340,7 +358,7 @@ class GeometrySegmenter(Segmenter):
             for j, where in enumerate(motions):
                 behind = _anomaly.warp_to(hidden, where, self._work, nearest=True) > 0
                 defined[j] = defined[j] & ~behind
-        return [_robust_top(scores, defined), _robust_top(scenes, defined)]
+        return [_robust_top(scores, defined, o.still_top), _robust_top(scenes, defined)]
 
     def _warn(self, result: Segmentation, key: str) -> None:
         result.info.setdefault("warnings", []).append(key)
@@ -441,8 +459,10 @@ class GeometrySegmenter(Segmenter):
                 "still_comparisons": dict(self.comparisons)}
 
 
-def _robust_top(maps: list[np.ndarray], defined: list[np.ndarray]) -> np.ndarray:
-    """Per pixel, over the maps defined there: the mean of the upper half after the largest.
+def _robust_top(
+    maps: list[np.ndarray], defined: list[np.ndarray], share: float = 0.5
+) -> np.ndarray:
+    """Per pixel, over the maps defined there: the mean of the upper ``share`` after the largest.
 
     A still occluder scores in most comparisons, whatever lies behind it; a single
     high score is more often an artefact of one frame (its overlay, its edge).
@@ -452,7 +472,7 @@ def _robust_top(maps: list[np.ndarray], defined: list[np.ndarray]) -> np.ndarray
     stack = -np.sort(-stack, axis=0)  # descending; undefined (-1) last
     count = (stack >= 0).sum(0)
     start = (count >= 3).astype(np.int64)  # drop the largest when there are three or more
-    take = np.maximum(1, (count - start + 1) // 2)
+    take = np.maximum(1, np.ceil((count - start) * share - 1e-9).astype(np.int64))
     csum = np.concatenate([np.zeros((1, *stack.shape[1:])), np.cumsum(np.maximum(stack, 0), 0)])
     rows = np.indices(count.shape)
     total = csum[start + take, rows[0], rows[1]] - csum[start, rows[0], rows[1]]
@@ -463,6 +483,22 @@ def _chain(iterable, sentinel):
     """``iterable`` followed by one ``sentinel`` (marks the end of the stream)."""
     yield from iterable
     yield sentinel
+
+
+def _centre_motion(H: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """[2] px: where H moves the frame's centre."""
+    centre = np.float64([[[size[0] / 2, size[1] / 2]]])
+    return (cv2.perspectiveTransform(centre, H) - centre)[0, 0]
+
+
+def _reversals(drift: list[np.ndarray], floor: float) -> float | None:
+    """Share of consecutive steps, both moving at least ``floor`` px, whose motion turns
+    by more than 90 degrees: about 0 for video, about half for shuffled frames."""
+    moving = [d for d in drift if np.hypot(*d) >= floor]
+    if len(moving) < 5:
+        return None
+    turns = [float(a @ b) < 0 for a, b in zip(moving, moving[1:], strict=False)]
+    return sum(turns) / len(turns)
 
 
 def pair_status(prompts: ImagePrompts, other: int) -> str:
