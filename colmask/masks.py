@@ -151,6 +151,8 @@ def generate(
         "border_ratio": round(float(border.mean()), 5),
         "screening": dict(verdicts),
         "warnings": seg_report.get("warnings", {}),
+        # images the segmenter declined to judge (border-only masks), reasons in prompts.json
+        "abstained": [p["image"] for p in per_image if p.get("abstained")],
     })
     finish_output(out)
     return out

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import cv2
 import numpy as np
@@ -12,6 +13,7 @@ from fakes.translating import translating_frames
 from colmask import plugins
 from colmask.evaluation.masks import confusion, evaluate
 from colmask.images import list_images
+from colmask.masks import generate
 from colmask.segmenters._parallax import Step
 from colmask.segmenters.geometry import GeometrySegmenter, GeometryWarning
 
@@ -279,13 +281,15 @@ def test_a_photo_set_without_occluders_gets_almost_no_mask(shared_data, tmp_path
         # a third of the size, for speed
         small = cv2.resize(cv2.imread(str(path)), (944, 709), interpolation=cv2.INTER_AREA)
         cv2.imwrite(str(images / path.name), small)
-    seg = GeometrySegmenter()
-    with pytest.warns(UserWarning, match="abstained"):
-        results = list(seg.segment(list_images(images)))
-    assert np.mean([r.occluder.mean() for r in results]) < 0.02
-    assert seg.report()["warnings"].get("abstained", 0) >= 2
-    assert all("motion_model_unfit" in r.info["abstained"] for r in results
-               if r.info.get("abstained"))
+    with pytest.warns(GeometryWarning, match="abstained"):
+        out = generate(images, tmp_path / "masks")
+    report = json.loads((out / "masks_report.json").read_text())
+    prompts = json.loads((out / "prompts.json").read_text())["images"]
+    assert report["mean_foreground_ratio"] < 0.02
+    assert len(report["abstained"]) >= 2 and report["warnings"]["abstained"] == len(
+        report["abstained"])
+    reasons = {p["image"]: p.get("abstained", "") for p in prompts}
+    assert all(reasons[name].startswith("motion_model_unfit") for name in report["abstained"])
 
 
 def _warnings_of(sequence) -> list[str]:
