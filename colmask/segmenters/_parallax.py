@@ -83,8 +83,13 @@ def residual_field(
     return (sums[..., :2] / weight).astype(np.float32)
 
 
-def median_motion(positions: np.ndarray) -> float:
-    """Median displacement px of the frame's corners and centre under ``positions``."""
-    h, w = positions.shape[:2]
-    pts = [(0, 0), (0, w - 1), (h - 1, 0), (h - 1, w - 1), (h // 2, w // 2)]
-    return float(np.median([np.hypot(*(positions[y, x] - (x, y))) for y, x in pts]))
+def median_motion(where: np.ndarray, size: tuple[int, int]) -> float:
+    """Median displacement px of the frame's corners and centre under ``where``: H
+    [3 x 3] or a positions map [h x w x 2]; size = (w, h)."""
+    w, h = size
+    pts = np.float64([(0, 0), (w - 1, 0), (0, h - 1), (w - 1, h - 1), (w // 2, h // 2)])
+    if where.shape == (3, 3):
+        moved = cv2.perspectiveTransform(pts[None], where)[0]
+    else:
+        moved = where[pts[:, 1].astype(int), pts[:, 0].astype(int)].astype(np.float64)
+    return float(np.median(np.linalg.norm(moved - pts, axis=1)))

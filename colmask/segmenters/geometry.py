@@ -301,15 +301,21 @@ class GeometrySegmenter(Segmenter):
         return self._borders[k]
 
     def _scene(self, c: int, k: int) -> np.ndarray | None:
-        """Where frame c's pixels go in frame k under the scene's motion: a positions map
-        [h x w x 2] float32 work px, composed from the adjacent steps (None: a step failed)."""
-        positions = self._identity
+        """Where frame c's pixels go in frame k under the scene's motion, composed from the
+        adjacent steps (work px): H [3 x 3] while every step is a homography, else a
+        positions map [h x w x 2] float32; None where a step failed."""
         step = 1 if k > c else -1
-        for j in range(c, k, step):
-            motion = self._steps.get((j, j + step))
-            if motion is None:
-                return None
-            positions = motion.apply(positions)
+        motions = [self._steps.get((j, j + step)) for j in range(c, k, step)]
+        if any(m is None for m in motions):
+            return None
+        if all(m.field is None for m in motions):  # a chain of homographies is one
+            H = np.eye(3)
+            for m in motions:
+                H = m.H @ H
+            return H
+        positions = self._identity
+        for m in motions:
+            positions = m.apply(positions)
         return positions
 
     def _stillness(self, c: int, image: np.ndarray) -> list[np.ndarray]:
@@ -332,7 +338,7 @@ class GeometrySegmenter(Segmenter):
             where = None if k == c else self._scene(c, k)
             if where is None:
                 continue
-            if _parallax.median_motion(where) < po.min_dominant_motion * self._scale:
+            if _parallax.median_motion(where, self._work) < po.min_dominant_motion * self._scale:
                 self.comparisons["static"] += 1
                 continue  # a camera that did not move cannot tell still from scene
             score, inside, scene = _anomaly.stillness_map(
