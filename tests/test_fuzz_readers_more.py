@@ -10,6 +10,7 @@ without a word, and JSON that is no object or no JSON at all.
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
 import struct
 from pathlib import Path
@@ -21,6 +22,9 @@ from fakes import stand_in
 from fakes.scenes import build_plane_workspace
 
 from colmask import compare, compare_tables, depth_filters, pipeline, run_report
+from colmask.binary_io import read_json
+from colmask.dense.builtin import STATE, PatchMatchBackend
+from colmask.dense.patchmatch import PRESETS
 from colmask.dense.ply import write_ply
 from colmask.errors import ColmaskError
 from colmask.evaluation.sparse import evaluate
@@ -28,7 +32,10 @@ from colmask.external.apd_mvs import export_apd_input
 from colmask.external.colmap_pm import write_patch_match_config
 from colmask.external.openmvs import OpenMVSBackend
 from colmask.files import INCOMPLETE
+from colmask.mask_files import CAMERA_MASK, colmap_mask_name, write_mask
 from colmask.pipeline import RunOptions
+from colmask.synth import calibration
+from colmask.synth.figure import contact_sheet
 
 
 @pytest.fixture(scope="module")
@@ -163,3 +170,57 @@ def test_compare_refuses_a_corrupt_earlier_report(images, tmp_path, blob):
         compare.compare(images, report, ["none"])
     _one_line_naming(exc, compare.COMPARE_JSON)
     assert not (report / INCOMPLETE).exists()  # refused before anything was touched
+
+
+@pytest.mark.parametrize("blob", CORRUPT_JSON, ids=range(len(CORRUPT_JSON)))
+def test_mvs_refuses_a_corrupt_state_record(plane, tmp_path, blob):
+    ws = tmp_path / "dense"
+    shutil.copytree(plane.workspace, ws, symlinks=True)  # with depth maps: a record to read
+    (ws / STATE).write_bytes(blob)
+    with pytest.raises(ColmaskError) as exc:
+        PatchMatchBackend(preset="fast", threads=1, jobs=1).run(ws)
+    _one_line_naming(exc, str(ws / STATE))
+
+
+def test_mvs_overwrite_replaces_a_corrupt_state_record(plane, tmp_path):
+    ws = tmp_path / "dense"
+    shutil.copytree(plane.workspace, ws, symlinks=True)
+    (ws / STATE).write_bytes(b"{")
+    quick = dataclasses.replace(PRESETS["fast"], scales=(1,), iterations=(1,),
+                                geometric_iterations=0)
+    PatchMatchBackend(options=quick, overwrite=True, threads=1, jobs=1).run(ws)
+    assert read_json(ws / STATE)["scales"] == [1]  # the record of this run
+
+
+def _sequence(tmp_path: Path, meta: bytes) -> Path:
+    """A synthetic sequence's layout (one frame, its masks) with ``meta`` as gt/meta.json."""
+    seq = tmp_path / "seq"
+    (seq / "images").mkdir(parents=True)
+    cv2.imwrite(str(seq / "images" / "f0.png"), np.full((24, 32, 3), 90, np.uint8))
+    write_mask(seq / "gt" / CAMERA_MASK, np.ones((24, 32), bool))
+    write_mask(seq / "gt" / "masks" / colmap_mask_name("f0.png"), np.ones((24, 32), bool))
+    (seq / "gt" / "meta.json").write_bytes(meta)
+    return seq
+
+
+#: valid JSON objects without a camera of the shape calibration() reads
+NO_CAMERA = [b"{}", b'{"camera": 3}', b'{"camera": {"model": "PINHOLE"}}',
+             b'{"camera": {"model": "PINHOLE", "params": ["a"]}}']
+
+
+@pytest.mark.parametrize("blob", CORRUPT_JSON + NO_CAMERA,
+                         ids=range(len(CORRUPT_JSON) + len(NO_CAMERA)))
+def test_synth_calibration_refuses_a_corrupt_meta(tmp_path, blob):
+    seq = _sequence(tmp_path, blob)
+    with pytest.raises(ColmaskError) as exc:
+        calibration(seq / "gt")
+    _one_line_naming(exc, str(seq / "gt" / "meta.json"))
+
+
+@pytest.mark.parametrize("blob", CORRUPT_JSON, ids=range(len(CORRUPT_JSON)))
+def test_synth_contact_sheet_refuses_a_corrupt_meta(tmp_path, blob):
+    seq = _sequence(tmp_path, blob)
+    with pytest.raises(ColmaskError) as exc:
+        contact_sheet(seq, tmp_path / "sheet.png", [0])
+    _one_line_naming(exc, str(seq / "gt" / "meta.json"))
+    assert not (tmp_path / "sheet.png").exists()

@@ -36,6 +36,7 @@ from typing import Any
 
 import numpy as np
 
+from colmask.binary_io import read_json
 from colmask.dense.masks import MASK_MARGIN, DenseMasks
 from colmask.dense.patchmatch import (
     KERNELS,
@@ -387,9 +388,9 @@ class PatchMatchBackend(MVSBackend):
         path = workspace / STATE
         maps = path.parent / "depth_maps"
         made = maps.is_dir() and any(maps.iterdir())  # a record without maps holds nothing
-        recorded = json.loads(path.read_text()) if path.is_file() and made else None
-        if self.overwrite:
-            recorded = None
+        # not read under --overwrite, so that it replaces a corrupt record too
+        recorded = (read_json(path, "MVS state record")
+                    if path.is_file() and made and not self.overwrite else None)
         if recorded is not None and recorded != settings:
             changes = ", ".join(
                 f"{FLAGS.get(k, k)} {recorded.get(k)!r} -> {settings.get(k)!r}"

@@ -18,9 +18,10 @@ Open3D and the renderer load on first use of ``generate`` or ``build_world``.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
+from colmask.binary_io import read_json
+from colmask.errors import ColmaskError
 from colmask.synth.presets import PRESETS, SynthOptions
 
 __all__ = ["PRESETS", "SynthOptions", "World", "build_world", "calibration", "frame_name",
@@ -40,5 +41,11 @@ def __getattr__(name: str):
 def calibration(gt: str | Path) -> tuple[str, str]:
     """``(camera model, "fx,fy,cx,cy")`` of a synthetic sequence, from ``gt/meta.json``: the
     intrinsics a calibrated rig would hand to ``colmask sfm --camera-params``."""
-    camera = json.loads((Path(gt) / "meta.json").read_text())["camera"]
-    return camera["model"], ",".join(f"{p:.6f}" for p in camera["params"])
+    path = Path(gt) / "meta.json"
+    camera = read_json(path, "synthetic sequence metadata").get("camera")
+    try:
+        return camera["model"], ",".join(f"{p:.6f}" for p in camera["params"])
+    except (TypeError, KeyError, ValueError) as exc:  # valid JSON of another shape
+        raise ColmaskError(
+            f"corrupt synthetic sequence metadata {path}: no camera model and params"
+        ) from exc

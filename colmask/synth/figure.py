@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from colmask.binary_io import read_json
 from colmask.files import write_image
 from colmask.images import read_image
 from colmask.mask_files import CAMERA_MASK, colmap_mask_name, read_mask
@@ -31,7 +31,7 @@ def contact_sheet(seq: str | Path, out: str | Path, frames: list[int], columns: 
                   width: int = 640) -> Path:
     """Write a grid of ``frames`` (indices) of sequence ``seq``: each as image | overlay."""
     seq = Path(seq)
-    meta = json.loads((seq / "gt" / "meta.json").read_text())
+    meta = read_json(seq / "gt" / "meta.json", "synthetic sequence metadata")
     tiles = []
     for index in frames:
         name = meta["images"][index]["name"]
