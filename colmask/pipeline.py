@@ -105,6 +105,40 @@ def _read_json(path: Path) -> dict:
     return read_json(path, "run record") if path.is_file() else {}
 
 
+def _read_state(path: Path) -> dict:
+    """``WORK/.run_state.json`` as :func:`_run_locked` writes it, ``{"stages": {STAGE:
+    {"options": {...}, "finished": bool}}}``; a record that is no JSON or of another shape
+    (hand-edited, another version's) is one ColmaskError naming it, not a KeyError later."""
+    if not path.is_file():
+        return {"stages": {}}
+    again = "rerun with --overwrite to start again"
+    try:
+        state = read_json(path, "run state record")
+    except ColmaskError as exc:
+        raise ColmaskError(f"{exc}; {again}") from exc
+
+    def wrong(where: str, value: Any, expected: str) -> ColmaskError:
+        held = "missing or null" if value is None else type(value).__name__
+        return ColmaskError(
+            f"corrupt run state record {path}: {where} is {held}, expected {expected}; {again}"
+        )
+
+    stages = state.get("stages")
+    if not isinstance(stages, dict):
+        raise wrong("stages", stages, "an object of stages")
+    for stage, record in stages.items():
+        if stage not in STAGES:
+            raise ColmaskError(f"corrupt run state record {path}: unknown stage {stage!r} "
+                               f"(valid: {', '.join(STAGES)}); {again}")
+        if not isinstance(record, dict):
+            raise wrong(f"stages.{stage}", record, "an object")
+        if not isinstance(record.get("options"), dict):
+            raise wrong(f"stages.{stage}.options", record.get("options"), "an object")
+        if not isinstance(record.get("finished"), bool):
+            raise wrong(f"stages.{stage}.finished", record.get("finished"), "true or false")
+    return state
+
+
 def _as_json(obj: Any) -> Any:
     """``obj`` as it reads back from a report (paths become strings, tuples lists)."""
     return json.loads(json.dumps(obj, default=str))
@@ -247,7 +281,7 @@ def _run_locked(images: Path, work: Path, options: RunOptions, overwrite: bool) 
             elif child.name != INCOMPLETE:
                 child.unlink()
     remove_partial_files(work, recursive=False)  # what a killed run was writing here
-    state = _read_json(work / RUN_STATE) or {"stages": {}}
+    state = _read_state(work / RUN_STATE)
     stale = _plan(work, images, options, state)
     timer = StageTimer()
     masks_dir, sfm_dir = work / MASKS, work / SFM
