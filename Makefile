@@ -18,8 +18,8 @@ PLUGIN_VENV ?= .venv-plugins
 system-deps:
 	@missing=""; \
 	command -v colmap >/dev/null || missing="$$missing colmap"; \
-	ldconfig -p | grep -q libusb-1.0 || missing="$$missing libusb-1.0-0"; \
-	ldconfig -p | grep -q libgomp || missing="$$missing libgomp1"; \
+	ldconfig -p | grep libusb-1.0 >/dev/null || missing="$$missing libusb-1.0-0"; \
+	ldconfig -p | grep libgomp >/dev/null || missing="$$missing libgomp1"; \
 	if [ -n "$$missing" ]; then \
 	  echo "installing system packages:$$missing"; \
 	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
