@@ -24,10 +24,25 @@ def crane_small(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
-    """``../shared/data`` (small real image sets); tests that need it skip without it."""
-    if not SHARED_DATA.is_dir():
-        pytest.skip("shared data folder not available")
-    return SHARED_DATA
+    """The small real image sets: ``$COLMASK_DATA``, else ``../shared/data``; tests that
+    need them skip without them."""
+    root = Path(os.environ["COLMASK_DATA"]) if os.environ.get("COLMASK_DATA") else SHARED_DATA
+    if not root.is_dir():
+        pytest.skip(f"real data folder {root} not available (set COLMASK_DATA)")
+    return root
+
+
+@pytest.fixture
+def flat_images(tmp_path) -> Path:
+    """Three flat 32x24 frames: the mask stage runs on them, SfM finds nothing to match."""
+    import cv2
+    import numpy as np
+
+    folder = tmp_path / "images"
+    folder.mkdir()
+    for i in range(3):
+        cv2.imwrite(str(folder / f"f{i}.png"), np.full((24, 32, 3), 40 * i, np.uint8))
+    return folder
 
 
 def pytest_collection_modifyitems(config, items):

@@ -120,12 +120,8 @@ CORRUPT_JSON = [b"", b"{", b"[]", b"\xff\xfe{}", b"[" * 100000]
 
 
 @pytest.fixture
-def images(tmp_path) -> Path:
-    folder = tmp_path / "images"
-    folder.mkdir()
-    for i in range(3):
-        cv2.imwrite(str(folder / f"f{i}.png"), np.full((24, 32, 3), 40 * i, np.uint8))
-    return folder
+def images(flat_images) -> Path:
+    return flat_images
 
 
 @pytest.mark.parametrize("blob", CORRUPT_JSON, ids=range(len(CORRUPT_JSON)))

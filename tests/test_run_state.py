@@ -9,8 +9,6 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import cv2
-import numpy as np
 import pytest
 
 from colmask import pipeline
@@ -38,13 +36,8 @@ WRONG_SHAPES = {
 
 
 @pytest.fixture
-def images(tmp_path) -> Path:
-    """Three flat frames: masks run on them, SfM finds nothing to match."""
-    folder = tmp_path / "images"
-    folder.mkdir()
-    for i in range(3):
-        cv2.imwrite(str(folder / f"f{i}.png"), np.full((24, 32, 3), 40 * i, np.uint8))
-    return folder
+def images(flat_images) -> Path:
+    return flat_images
 
 
 def _interrupted(tmp_path: Path, state: dict) -> Path:
