@@ -320,20 +320,26 @@ def _run_locked(images: Path, work: Path, options: RunOptions, overwrite: bool) 
                 if "masks" in stale:
                     shutil.rmtree(masks_dir, ignore_errors=True)
                 remove_partial_files(masks_dir)
+                # overwrite: a run killed after the masks were finished, before their record
+                # said so, left a finished folder, which generate would refuse
                 mask_stage.generate(
                     images, masks_dir, segmenter=options.segmenter,
                     segmenter_options=options.segmenter_options, preset=options.mask_preset,
+                    overwrite=True,
                 )
             done("masks")
     with timer("sfm"):
         if start("sfm"):
             with output_lock(sfm_dir):
                 remove_partial_files(sfm_dir)
-                sparse.reconstruct(
-                    images, sfm_dir, masks_dir if options.sparse_masks else None,
-                    preset=options.sfm_preset, camera_model=options.camera_model,
-                    camera_params=options.camera_params,
-                )
+                # a run killed after SfM finished, before its record said so, left a finished
+                # folder: made with these options (_plan refuses others), so kept, not refused
+                if not finished(sfm_dir, SFM_REPORT):
+                    sparse.reconstruct(
+                        images, sfm_dir, masks_dir if options.sparse_masks else None,
+                        preset=options.sfm_preset, camera_model=options.camera_model,
+                        camera_params=options.camera_params,
+                    )
             done("sfm")
     with timer("depth"):
         dense_masks = None
