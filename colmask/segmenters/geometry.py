@@ -264,26 +264,26 @@ class GeometrySegmenter(Segmenter):
             self.warnings[key.split(": ")[-1]] += 1
 
     def _scene_step(self, pair: PairGeometry) -> _parallax.Step:
-        """The scene's motion to ``pair.other`` in work px: H plus the parallax of its
-        scene matches (epipolar inliers that are not stationary)."""
-        s, po = self._scale, self._prompt_options
+        """The scene's motion to ``pair.other`` in work px: H, plus for a strongly
+        non-planar pair the parallax of its scene matches (``_parallax``)."""
+        s, o = self._scale, self.options
         H = _anomaly.to_work(pair.H_this_to_other, s, "H")
+        if not pair.inlier.any():
+            return _parallax.Step(H)
         this = (pair.points_this + 0.5) * s - 0.5
         other = (pair.points_other + 0.5) * s - 0.5
-        predicted = np.linalg.norm(cv2.perspectiveTransform(
-            this[None].astype(np.float64), H)[0] - this, axis=1) if len(this) else np.zeros(0)
-        moved = np.linalg.norm(other - this, axis=1)
+        by_h = cv2.perspectiveTransform(this[None].astype(np.float64), H)[0]
+        h_error = np.linalg.norm(by_h - other, axis=1)
+        if np.mean(h_error[pair.inlier] <= self._prompt_options.ransac_threshold * s) >= (
+                o.parallax_planar):
+            return _parallax.Step(H)  # near-planar: H alone describes the scene
         # matches that move much less than H predicts are the occluder candidates (a rig
         # riding with the camera): they never shape the scene's field, at any camera speed
-        lagging = moved < self.options.parallax_min_motion * predicted
+        lagging = (np.linalg.norm(other - this, axis=1)
+                   < o.parallax_min_motion * np.linalg.norm(by_h - this, axis=1))
         scene = pair.inlier & ~lagging
-        h_fits = np.linalg.norm(cv2.perspectiveTransform(this[None].astype(np.float64), H)[0]
-                                - other, axis=1) <= po.ransac_threshold * s if len(this) else []
-        if not pair.inlier.any() or np.mean(h_fits[pair.inlier]) >= self.options.parallax_planar:
-            return _parallax.Step(H)  # near-planar: H alone describes the scene
-        field = _parallax.residual_field(
-            this[scene], other[scene], H, self._work, self.options.parallax_sigma
-        )
+        field = _parallax.residual_field(this[scene], other[scene], H, self._work,
+                                         o.parallax_sigma)
         return _parallax.Step(H, field)
 
     def _image(self, k: int) -> np.ndarray:
