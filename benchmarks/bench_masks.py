@@ -188,12 +188,12 @@ def score_stage(seq: Path, work: Path, ignore: Path | None) -> dict:
     scores = evaluate(out, seq / "gt" / "masks", ignore=ignore)
     prompts = json.loads((out / "prompts.json").read_text())["images"]
     return {"mIoU": scores["mIoU"], "mRecall": scores["mRecall"],
-            "mPrecision": scores["mPrecision"], "masked": _masked(out, prompts),
+            "mPrecision": scores["mPrecision"], "masked": _masked(prompts),
             "abstained": sum(1 for p in prompts if p.get("abstained")),
             "images": len(prompts), "s_per_image": seconds / len(prompts)}
 
 
-def _masked(out: Path, prompts: list[dict]) -> float:
+def _masked(prompts: list[dict]) -> float:
     """Mean share of each image's pixels masked as occluder (the border left out)."""
     return float(sum(p["foreground_ratio"] for p in prompts) / max(len(prompts), 1))
 
@@ -259,7 +259,7 @@ def score_photos(images: Path, work: Path) -> dict:
     start = time.perf_counter()
     out = generate(images, work, overwrite=True)
     prompts = json.loads((out / "prompts.json").read_text())["images"]
-    return {"mIoU": None, "mRecall": None, "mPrecision": None, "masked": _masked(out, prompts),
+    return {"mIoU": None, "mRecall": None, "mPrecision": None, "masked": _masked(prompts),
             "abstained": sum(1 for p in prompts if p.get("abstained")), "images": len(prompts),
             "s_per_image": (time.perf_counter() - start) / len(prompts)}
 
