@@ -28,10 +28,10 @@ from pathlib import Path
 
 from colmask import plugins, synth
 from colmask.cli.compare import parse_segmenter_options
-from colmask.compare import COMPARE_JSON, compare
-from colmask.compare_report import columns_of
-from colmask.compare_tables import to_markdown
-from colmask.pipeline import RunOptions
+from colmask.compare.methods import COMPARE_JSON, compare
+from colmask.compare.report import columns_of
+from colmask.compare.tables import to_markdown
+from colmask.pipeline.runner import RunOptions
 
 LEARNED = ("yolo-box", "text-prompt", "geometry-sam2", "manual-sam2")
 

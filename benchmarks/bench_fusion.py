@@ -52,8 +52,8 @@ def main() -> int:
     import numpy as np
 
     from colmask.dense.fusion import PRESETS, fuse
-    from colmask.dense.ply import read_points
-    from colmask.evaluation.dense import evaluate, evaluate_points
+    from colmask.evaluate.dense import evaluate, evaluate_points
+    from colmask.io.ply import read_points
 
     rows = []
     for label, *changes in args.variant:

@@ -21,7 +21,7 @@ Real data comes from ``COLMASK_DATA`` (else ``../shared/data``); a set that is n
 is left out with a note. The rest of this docstring is the original Table 2 run:
 
 For every synthetic sequence (rendered once into ``--data``, seed 0) and every
-variant, runs the whole mask stage (``colmask.masks.generate``: segmenter,
+variant, runs the whole mask stage (``colmask.masks.generate.generate``: segmenter,
 screening, border merge) and scores the written masks against ``gt/masks``:
 
 - ``final``: the validity masks as COLMAP gets them (border included), the
@@ -64,8 +64,8 @@ def dataset(data: Path, preset: str, frames: int | None = None, size=None) -> Pa
 
 
 def run_variant(seq: Path, preset: str, options: dict, work: Path) -> dict:
-    from colmask.evaluation.masks import evaluate
-    from colmask.masks import generate
+    from colmask.evaluate.masks import evaluate
+    from colmask.masks.generate import generate
 
     start = time.perf_counter()
     out = generate(seq / "images", work, segmenter="geometry", segmenter_options=options,
@@ -89,7 +89,7 @@ def run_variant(seq: Path, preset: str, options: dict, work: Path) -> dict:
 
 def speed(seq: Path, preset: str) -> dict:
     from colmask.images import list_images
-    from colmask.segmenters.geometry import GeometrySegmenter
+    from colmask.masks.segmenters.geometry.segmenter import GeometrySegmenter
 
     sequence = list_images(seq / "images")
     seg = GeometrySegmenter(preset=preset)
@@ -107,9 +107,9 @@ def davis(folder: Path) -> dict:
     """The geometry segmenter's raw occluders against DAVIS objects (gt: 255 = object)."""
     import cv2
 
-    from colmask.evaluation.masks import confusion, summarize
+    from colmask.evaluate.masks import confusion, summarize
     from colmask.images import list_images
-    from colmask.segmenters.geometry import GeometrySegmenter
+    from colmask.masks.segmenters.geometry.segmenter import GeometrySegmenter
 
     sequence = list_images(folder / "images")
     counts, abstained = [], 0
@@ -129,7 +129,7 @@ def figure(images: Path, index: int, out: Path, context: int = 5) -> Path:
     import numpy as np
 
     from colmask.images import list_images
-    from colmask.segmenters.geometry import GeometrySegmenter
+    from colmask.masks.segmenters.geometry.segmenter import GeometrySegmenter
 
     sequence = list_images(images)
     lo, hi = max(0, index - context), min(len(sequence), index + context + 1)
@@ -179,8 +179,8 @@ def synth_case(data: Path, preset: str, seed: int, changes: dict | None = None,
 
 def score_stage(seq: Path, work: Path, ignore: Path | None) -> dict:
     """The whole mask stage on ``seq/images``, scored against ``seq/gt/masks``."""
-    from colmask.evaluation.masks import evaluate
-    from colmask.masks import generate
+    from colmask.evaluate.masks import evaluate
+    from colmask.masks.generate import generate
 
     start = time.perf_counter()
     out = generate(seq / "images", work, overwrite=True)
@@ -254,7 +254,7 @@ def suite_cases(data: Path, split: str, seeds: list[int]) -> list[tuple[str, str
 
 
 def score_photos(images: Path, work: Path) -> dict:
-    from colmask.masks import generate
+    from colmask.masks.generate import generate
 
     start = time.perf_counter()
     out = generate(images, work, overwrite=True)

@@ -25,7 +25,7 @@ import torch
 
 
 def record(args, rest: list[str]) -> int:
-    from colmask.dense import native
+    from colmask.dense.patchmatch.kernels import native
 
     calls, init, cost = [], native.SourceViews.__init__, native.cost
 

@@ -50,11 +50,11 @@ def main() -> int:
 
     import torch
 
-    from colmask.dense.masks import DenseMasks
-    from colmask.dense.patchmatch import PRESETS, FrameCache, PatchMatch
+    from colmask.dense.patchmatch.estimator import PRESETS, FrameCache, PatchMatch
+    from colmask.dense.validity import DenseMasks
     from colmask.dense.views import ViewSelectionOptions, depth_range, rank_sources
     from colmask.dense.workspace import read_workspace
-    from colmask.report import peak_rss_mib
+    from colmask.reports.timing import peak_rss_mib
     from colmask.synth import generate
 
     sys.path.insert(0, str(Path(__file__).parent))

@@ -107,7 +107,7 @@ def disparity_scores(estimate: np.ndarray, truth: np.ndarray) -> dict:
 
 def middlebury(out: Path, preset: str) -> int:
     """colmask mvs and StereoSGBM on Motorcycle, one Markdown row each."""
-    from colmask.depth_maps import depth_map_path, read_array
+    from colmask.io.depth_maps import depth_map_path, read_array
 
     ws = out / "motorcycle"
     c, truth = middlebury_workspace(ws)

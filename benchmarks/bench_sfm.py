@@ -30,10 +30,10 @@ from pathlib import Path
 
 from colmask import plugins, synth
 from colmask.errors import ColmaskError
-from colmask.evaluation.sparse import evaluate
+from colmask.evaluate.sparse import evaluate
 from colmask.files import is_incomplete, write_json
-from colmask.sparse import PRESETS, reconstruct
-from colmask.two_view_graph import plot_boundaries
+from colmask.sparse.reconstruct import PRESETS, reconstruct
+from colmask.sparse.two_view_graph import plot_boundaries
 
 
 def mask_sources(scene_dir: Path, out: Path, wanted: list[str]) -> dict[str, Path]:
@@ -44,7 +44,7 @@ def mask_sources(scene_dir: Path, out: Path, wanted: list[str]) -> dict[str, Pat
         if "geometry" not in plugins.names("segmenter"):
             print("colmask masks: geometry segmenter not installed; skipped", file=sys.stderr)
         else:
-            from colmask import masks
+            from colmask.masks import generate as masks
 
             target = out / "masks" / scene_dir.name
             if not (target / "masks_report.json").is_file():

@@ -68,8 +68,8 @@ def _gt(gt: Path, name: str) -> np.ndarray:
 def run_case(images: Path, gt: Path, ignore: Path | None, calibrated: bool):
     """Per pixel (of the judged ones): score or probability, inside the mask, occluder."""
     from colmask.images import list_images
-    from colmask.masks import border_mask
-    from colmask.segmenters.geometry import GeometrySegmenter
+    from colmask.masks.generate import border_mask
+    from colmask.masks.segmenters.geometry.segmenter import GeometrySegmenter
 
     sequence = list_images(images)
     seg = GeometrySegmenter()
@@ -89,7 +89,7 @@ def run_case(images: Path, gt: Path, ignore: Path | None, calibrated: bool):
 
 def fit(rows) -> dict[bool, list[float]]:
     """Occluder share per score knot, inside and outside the mask (monotone, by pooling)."""
-    from colmask.segmenters.geometry import SOFT_KNOTS
+    from colmask.masks.segmenters.geometry.segmenter import SOFT_KNOTS
 
     score, inside, truth = (np.concatenate(c) for c in zip(*rows, strict=True))
     knots = np.asarray(SOFT_KNOTS)
@@ -137,7 +137,7 @@ def main() -> None:
         for name, images, gt, ignore in cases(args.data, "tune"):
             rows.append(run_case(images, gt, ignore, calibrated=False))
             print(f"{name}: {len(rows[-1][0])} pixels", flush=True)
-        from colmask.segmenters.geometry import SOFT_KNOTS
+        from colmask.masks.segmenters.geometry.segmenter import SOFT_KNOTS
 
         table = fit(rows)
         print(f"SOFT_KNOTS = {SOFT_KNOTS}\nSOFT_TABLE = {{\n    True: {tuple(table[True])},"

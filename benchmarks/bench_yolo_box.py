@@ -4,7 +4,7 @@
     python benchmarks/bench_yolo_box.py --weights DIR [--split held-out|tune|all]
         [--classes all,person,car,truck,bus,motorbike] [--step 1] [--json OUT]
 
-Per sequence and class set, the whole mask stage (``colmask.masks.generate``: boxes,
+Per sequence and class set, the whole mask stage (``colmask.masks.generate.generate``: boxes,
 screening, border) scored against the DAVIS object (gt: 255 = object), in the same way
 as ``bench_masks.py --suite`` scores ``geometry``'s raw occluders: ``raw`` = the filled
 boxes before screening, ``final`` = what COLMAP gets (a rejected mask masks nothing).
@@ -30,10 +30,10 @@ def score(folder: Path, weights: Path, classes: str | None, work: Path, step: in
     import cv2
     import numpy as np
 
-    from colmask.evaluation.masks import confusion, summarize
-    from colmask.mask_files import read_mask
-    from colmask.masks import generate
-    from colmask.segmenters.yolo_box import fill_boxes
+    from colmask.evaluate.masks import confusion, summarize
+    from colmask.io.mask_files import read_mask
+    from colmask.masks.generate import generate
+    from colmask.masks.segmenters.yolo_box import fill_boxes
 
     images = work / "images"
     if images.exists():

@@ -12,7 +12,7 @@ position error after a similarity alignment to the true poses (as a fraction of
 the scene extent), rotation error, 3D points that live on the occluders, and the
 verified two-view edges across each weak temporal boundary (the paper's Table 4).
 
-Deliberately independent of ``colmask.sparse`` so it can check that module.
+Deliberately independent of ``colmask.sparse.reconstruct`` so it can check that module.
 """
 
 from __future__ import annotations

@@ -31,7 +31,7 @@ from colmask import __version__
 from colmask.errors import ColmaskError
 from colmask.files import finish_output, prepare_output, write_bytes, write_json
 from colmask.images import list_images
-from colmask.mask_files import CAMERA_MASK, colmap_mask_name, write_mask
+from colmask.io.mask_files import CAMERA_MASK, colmap_mask_name, write_mask
 from colmask.synth import imaging
 
 DAVIS_TUNE = ("soapbox", "scooter-black", "cows", "goat")

@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
-from colmask.postprocess import PostprocessOptions
+from colmask.masks.postprocess import PostprocessOptions
 
 if TYPE_CHECKING:
     from colmask.images import ImageSequence
@@ -55,7 +55,7 @@ class Segmenter(Component):
 
     ``segment`` yields one :class:`Segmentation` per image, in sequence order,
     so that the caller can write each mask as soon as it exists. The caller
-    (``colmask.masks.generate``) then applies :attr:`postprocess`, degenerate
+    (``colmask.masks.generate.generate``) then applies :attr:`postprocess`, degenerate
     screening and the common border mask; a segmenter must not do that itself.
     Options arrive as keyword arguments from the CLI or Python
     (``masks_from``, ``device``, ``checkpoint``, ...); unknown ones raise.
@@ -132,7 +132,7 @@ class MVSBackend(Component):
     Reads ``workspace/images`` and ``workspace/sparse``; writes
     ``workspace/stereo/depth_maps/<name>.geometric.bin`` (z-depth, m, 0 = invalid)
     and ``normal_maps/<name>.geometric.bin`` (camera frame, unit length) in
-    COLMAP's binary format (``colmask.depth_maps``). ``masks_dir`` holds
+    COLMAP's binary format (``colmask.io.depth_maps``). ``masks_dir`` holds
     validity masks in the undistorted frame, COLMAP naming; None = no mask.
     Returns the ``stereo`` folder.
     """

@@ -23,11 +23,11 @@ from colmask.errors import UnknownComponentError
 from colmask.interfaces import KINDS, Component
 
 DEFAULT_PLUGINS = (
-    "colmask.segmenters.builtin",
-    "colmask.matchers",
-    "colmask.dense.builtin",
-    "colmask.depth_filters",
-    "colmask.external",
+    "colmask.masks.segmenters.builtin",
+    "colmask.masks.matchers",
+    "colmask.dense.patchmatch.backend",
+    "colmask.dense.depth_filters",
+    "colmask.dense.external",
 )
 
 #: names that installable plugins provide, with the extra that installs them

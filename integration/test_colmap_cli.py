@@ -19,7 +19,7 @@ import numpy as np
 import pycolmap
 import pytest
 
-from colmask.mask_files import read_mask
+from colmask.io.mask_files import read_mask
 
 pytestmark = [
     pytest.mark.integration,
@@ -53,7 +53,7 @@ def colmask_masks(images: Path, gt_masks: Path, out: Path) -> Path:
     only 10 of 24 frames with its masks, while colmask sfm (pycolmap 4.2.1) registers all
     24 with the same masks; this test is about the file interface, not mask quality.
     """
-    from colmask import masks
+    from colmask.masks import generate as masks
 
     return masks.generate(images, out, segmenter="folder",
                           segmenter_options={"masks_from": gt_masks})
@@ -107,7 +107,7 @@ def test_colmap_38_registers_the_masked_sequence(masked_workflow):
     model_dir = root / "largest"
     model_dir.mkdir(exist_ok=True)
     model.write(str(model_dir))
-    from colmask.evaluation.sparse import evaluate
+    from colmask.evaluate.sparse import evaluate
 
     result = evaluate(model_dir, crane / "gt" / "sparse")
     # COLMAP 3.8 is not repeatable here: with the same database its mapper is, but its CPU

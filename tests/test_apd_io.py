@@ -8,8 +8,8 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from colmask import apd_io
 from colmask.errors import ColmaskError
+from colmask.io import apd as apd_io
 
 
 @pytest.mark.parametrize("dtype,channels,code", [("<f4", 1, 5), ("<f4", 3, 21), ("u1", 1, 0),

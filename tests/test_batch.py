@@ -21,9 +21,10 @@ from pathlib import Path
 
 import pytest
 
-from colmask import batch, pipeline
 from colmask.cli import main
 from colmask.errors import ColmaskError
+from colmask.pipeline import batch
+from colmask.pipeline import runner as pipeline
 
 
 @pytest.fixture(scope="module")

@@ -11,14 +11,14 @@ import numpy as np
 import pycolmap
 import pytest
 
-from colmask.colmap_db import (
+from colmask.errors import ColmaskError
+from colmask.io.mask_files import write_mask
+from colmask.sparse.database import (
     apply_masks,
     filter_matches,
     keypoint_validity,
     pair_id_to_images,
 )
-from colmask.errors import ColmaskError
-from colmask.mask_files import write_mask
 
 WIDTH, HEIGHT = 320, 240
 

@@ -15,8 +15,8 @@ import cv2
 import numpy as np
 import pytest
 
-from colmask.mask_files import read_mask, write_mask
-from colmask.masks import generate
+from colmask.io.mask_files import read_mask, write_mask
+from colmask.masks.generate import generate
 
 H, W, FRAME = 240, 320, 12
 HOLE = (slice(60, 180), slice(100, 220))  # rows, cols of the occluder rectangle

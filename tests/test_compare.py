@@ -14,13 +14,17 @@ import cv2
 import numpy as np
 import pytest
 
-from colmask import compare, compare_figures, compare_report, compare_tables, plugins
+from colmask import plugins
+from colmask.compare import figures as compare_figures
+from colmask.compare import methods as compare
+from colmask.compare import report as compare_report
+from colmask.compare import tables as compare_tables
 from colmask.errors import ColmaskError, UnknownComponentError
 from colmask.files import write_json
 from colmask.hookspecs import hookimpl
 from colmask.interfaces import Segmenter
-from colmask.mask_files import write_mask
-from colmask.pipeline import RunOptions
+from colmask.io.mask_files import write_mask
+from colmask.pipeline.runner import RunOptions
 
 W, H = 16, 12
 NAMES = [f"frame_{i:04d}.jpg" for i in range(4)]
@@ -387,7 +391,7 @@ def test_prompt_sheet_draws_prompts_blue_and_skips_methods_without_prompts(image
 
 
 def test_cloud_sheet_renders_every_cloud_from_one_view():
-    from colmask.figures import overview_view
+    from colmask.reports.figures import overview_view
 
     rng = np.random.default_rng(1)
     ground = np.column_stack([rng.uniform(-5, 5, (2000, 2)), np.zeros(2000)])

@@ -7,7 +7,7 @@ import pytest
 import toy_dense_scene as toy
 
 from colmask.cli import main
-from colmask.dense.masks import MASK_MARGIN, DenseMasks, grow_occluders, margin_px
+from colmask.dense.validity import MASK_MARGIN, DenseMasks, grow_occluders, margin_px
 from colmask.dense.workspace import read_workspace
 from colmask.errors import ColmaskError
 

@@ -1,4 +1,4 @@
-"""colmask.depth_filters and ``colmask filter-depth``: masked copies that fusion respects."""
+"""colmask.dense.depth_filters and ``colmask filter-depth``: masked copies that fusion respects."""
 
 from __future__ import annotations
 
@@ -13,10 +13,10 @@ import pytest
 from fakes.scenes import build_plane_workspace, in_rect, pixels_on_plane
 
 from colmask import plugins
-from colmask.depth_filters import filter_depth, mask_to_depth_size
-from colmask.depth_maps import depth_map_path, normal_map_path, read_array, write_array
+from colmask.dense.depth_filters import filter_depth, mask_to_depth_size
 from colmask.errors import ColmaskError
-from colmask.mask_files import colmap_mask_name, read_mask, write_mask
+from colmask.io.depth_maps import depth_map_path, normal_map_path, read_array, write_array
+from colmask.io.mask_files import colmap_mask_name, read_mask, write_mask
 
 
 def read_ply_xyz(path: Path) -> np.ndarray:

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from colmask.depth_maps import read_array, write_array
 from colmask.errors import ColmaskError
+from colmask.io.depth_maps import read_array, write_array
 
 
 def test_round_trip_and_planar_layout(tmp_path):

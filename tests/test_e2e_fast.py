@@ -13,11 +13,12 @@ from pathlib import Path
 
 import pytest
 
-from colmask import dense, pipeline
-from colmask.depth_maps import depth_map_path, read_array
+from colmask import dense
 from colmask.errors import ColmaskError
 from colmask.files import INCOMPLETE, LOCK_SUFFIX
-from colmask.pipeline import RunOptions
+from colmask.io.depth_maps import depth_map_path, read_array
+from colmask.pipeline import runner as pipeline
+from colmask.pipeline.runner import RunOptions
 
 
 @pytest.fixture(scope="module")

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from colmask.cli import main
-from colmask.dense.ply import write_ply
 from colmask.errors import ColmaskError
-from colmask.evaluation.dense import evaluate, evaluate_points, middle
+from colmask.evaluate.dense import evaluate, evaluate_points, middle
+from colmask.io.ply import write_ply
 
 
 def _grid(z=0.0, step=0.05, size=2.0):

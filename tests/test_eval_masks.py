@@ -11,8 +11,8 @@ import pytest
 
 from colmask.cli import main
 from colmask.errors import ColmaskError
-from colmask.evaluation.masks import METRIC_KEYS, confusion, evaluate, summarize
-from colmask.mask_files import write_mask
+from colmask.evaluate.masks import METRIC_KEYS, confusion, evaluate, summarize
+from colmask.io.mask_files import write_mask
 
 
 def _occ(shape, *boxes):

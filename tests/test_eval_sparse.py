@@ -12,7 +12,7 @@ import pycolmap
 import pytest
 
 from colmask.errors import ColmaskError
-from colmask.evaluation.sparse import align, evaluate
+from colmask.evaluate.sparse import align, evaluate
 
 
 def synthetic_model(frames: int = 8, seed: int = 0) -> pycolmap.Reconstruction:

@@ -22,7 +22,7 @@ import toy_dense_scene as toy
 
 from colmask import executors
 from colmask.cli import main
-from colmask.dense.builtin import PatchMatchBackend
+from colmask.dense.patchmatch.backend import PatchMatchBackend
 from colmask.errors import ColmaskError
 from colmask.files import _PARTIAL
 

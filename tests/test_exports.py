@@ -1,7 +1,7 @@
 """``colmask export-masks``: every format read back by that tool's own documented rule.
 
 Each reader below implements the rule as the tool documents or codes it (docs/formats.md
-cites the source), independently of colmask.exports, and must give back the source masks.
+cites the source), independently of colmask.io.exports, and must give back the source masks.
 """
 
 from __future__ import annotations
@@ -17,9 +17,9 @@ from PIL import Image
 
 from colmask.cli import main
 from colmask.errors import ColmaskError
-from colmask.exports import FORMATS, downscale_valid, export
 from colmask.files import write_json
-from colmask.mask_files import CAMERA_MASK, write_mask
+from colmask.io.exports import FORMATS, downscale_valid, export
+from colmask.io.mask_files import CAMERA_MASK, write_mask
 
 W, H = 40, 30
 NAMES = ("a.png", "b.jpg", "sub/c.png")

@@ -21,14 +21,15 @@ from fakes import stand_in
 from fakes.scenes import build_plane_workspace, in_rect, plane_depth
 from test_depth_filters import read_ply_xyz
 
-from colmask import apd_io, plugins
-from colmask.depth_maps import depth_map_path, normal_map_path, read_array
+from colmask import plugins
+from colmask.dense.external.apd_mvs import ApdMvsBackend
+from colmask.dense.external.colmap_pm import ColmapPatchMatchBackend
+from colmask.dense.external.openmvs import OpenMVSBackend
 from colmask.errors import ColmaskError
-from colmask.external.apd_mvs import ApdMvsBackend
-from colmask.external.colmap_pm import ColmapPatchMatchBackend
-from colmask.external.openmvs import OpenMVSBackend
-from colmask.mask_files import colmap_mask_name, read_mask
-from colmask.openmvs_io import read_dmap
+from colmask.io import apd as apd_io
+from colmask.io.depth_maps import depth_map_path, normal_map_path, read_array
+from colmask.io.mask_files import colmap_mask_name, read_mask
+from colmask.io.openmvs import read_dmap
 
 
 @pytest.fixture
@@ -92,7 +93,7 @@ def test_colmap_backend_on_cuda(tmp_path):
 
 
 def test_apd_input_layout(scene, tmp_path):
-    from colmask.external.apd_mvs import export_apd_input
+    from colmask.dense.external.apd_mvs import export_apd_input
 
     apd = export_apd_input(scene.workspace, tmp_path / "apd")
     folder = tmp_path / "apd"
@@ -191,7 +192,7 @@ def test_apd_corrupt_output(scene, tmp_path):
 
 def test_apd_world_normals_rotated_into_camera_frame(scene, tmp_path):
     """A tilted camera: the camera-frame normal must be R n_world, not n_world."""
-    from colmask.external.apd_mvs import ApdInput, convert_apd_outputs
+    from colmask.dense.external.apd_mvs import ApdInput, convert_apd_outputs
 
     angle = np.radians(20)
     R = np.array([[1, 0, 0], [0, np.cos(angle), -np.sin(angle)], [0, np.sin(angle), np.cos(angle)]])
@@ -300,7 +301,7 @@ def test_openmvs_dmap_of_another_image_size(scene, tmp_path):
 
 
 def test_binary_timeout_kills_a_silent_binary(tmp_path):
-    from colmask.external.process import run_binary
+    from colmask.dense.external.process import run_binary
 
     script = tmp_path / "hang.sh"
     script.write_text("#!/bin/sh\nsleep 30\necho never\n")  # a child holds stdout

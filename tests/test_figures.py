@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from colmask import figures
+from colmask.reports import figures
 
 
 def test_mask_overlay_tints_only_invalid_pixels():

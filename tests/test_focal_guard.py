@@ -1,5 +1,5 @@
-"""The SfM focal guard (colmask.sparse._map): a focal length that ran away, or a model that
-misses images, makes the mapping run again with the focal length held."""
+"""The SfM focal guard (colmask.sparse.reconstruct._map): a focal length that ran away, or a
+model that misses images, makes the mapping run again with the focal length held."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import pycolmap
 import pytest
 from toy_dense_scene import build
 
-from colmask import sparse
+from colmask.sparse import reconstruct as sparse
 
 
 def _model(root, n_views: int, focal_scale: float = 1.0) -> pycolmap.Reconstruction:

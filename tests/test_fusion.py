@@ -10,12 +10,12 @@ import pytest
 import toy_dense_scene as toy
 
 from colmask.cli import main
-from colmask.dense.builtin import write_stereo_configs
 from colmask.dense.fusion import PRESETS, FusionOptions, fuse
-from colmask.dense.ply import read_points
+from colmask.dense.patchmatch.backend import write_stereo_configs
 from colmask.dense.workspace import read_workspace
-from colmask.depth_maps import depth_map_path, normal_map_path, write_array
 from colmask.errors import ColmaskError
+from colmask.io.depth_maps import depth_map_path, normal_map_path, write_array
+from colmask.io.ply import read_points
 
 
 @pytest.fixture(scope="module")
@@ -71,7 +71,7 @@ def test_reference_pixels_back_project_to_their_points(exact, tmp_path):
     """CLOUD.ref.npz names each point's reference pixel; unmasked, some come from occluder
     pixels (the exact maps give them the ground's depth), masked, none do."""
     from colmask.dense.fusion import reference_path
-    from colmask.evaluation.dense import masked_references
+    from colmask.evaluate.dense import masked_references
 
     root, gt = exact
     out = fuse(root, tmp_path / "plain.ply")
@@ -94,9 +94,9 @@ def test_fusion_grows_the_occluders_as_the_depth_stage_does(exact, tmp_path):
     """With a margin no point comes from a pixel that close to an occluder; with
     --mask-margin 0 some do (the exact maps have depth there)."""
     from colmask.dense.fusion import reference_path
-    from colmask.dense.masks import DenseMasks
-    from colmask.evaluation.dense import masked_references
-    from colmask.mask_files import write_mask
+    from colmask.dense.validity import DenseMasks
+    from colmask.evaluate.dense import masked_references
+    from colmask.io.mask_files import write_mask
 
     root, _ = exact
     ws = read_workspace(root)
@@ -119,9 +119,9 @@ def test_points_near_an_occluder_need_more_sources(exact, tmp_path, capsys):
     only. The default band (16 px) is on with masks; bad values and a band asked for without
     masks are refused."""
     from colmask.dense.fusion import reference_path
-    from colmask.dense.masks import DenseMasks
-    from colmask.evaluation.dense import masked_references
-    from colmask.mask_files import write_mask
+    from colmask.dense.validity import DenseMasks
+    from colmask.evaluate.dense import masked_references
+    from colmask.io.mask_files import write_mask
 
     root, _ = exact
     ws = read_workspace(root)
@@ -226,7 +226,7 @@ def test_report_counts_what_the_candidates_pass(exact, tmp_path):
 
 
 def _colours(path) -> np.ndarray:
-    from colmask.dense.ply import _VERTEX
+    from colmask.io.ply import _VERTEX
 
     data = path.read_bytes()
     body = data[data.index(b"end_header\n") + len(b"end_header\n"):]

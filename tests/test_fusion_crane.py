@@ -7,7 +7,7 @@ import toy_dense_scene as toy
 
 from colmask.dense import run
 from colmask.dense.fusion import fuse
-from colmask.evaluation.dense import evaluate
+from colmask.evaluate.dense import evaluate
 
 
 @pytest.mark.slow

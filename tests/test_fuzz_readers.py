@@ -33,15 +33,16 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from colmask import apd_io, openmvs_io
-from colmask.binary_io import read_json
-from colmask.colmap_db import filter_matches, remove_masked_keypoints
-from colmask.dense.ply import read_points, write_ply
-from colmask.depth_maps import read_array, write_array
 from colmask.errors import ColmaskError
-from colmask.mask_files import read_mask, write_mask
-from colmask.sparse import read_model
-from colmask.two_view_graph import diagnose
+from colmask.io import apd as apd_io
+from colmask.io import openmvs as openmvs_io
+from colmask.io.binary import read_json
+from colmask.io.depth_maps import read_array, write_array
+from colmask.io.mask_files import read_mask, write_mask
+from colmask.io.ply import read_points, write_ply
+from colmask.sparse.database import filter_matches, remove_masked_keypoints
+from colmask.sparse.reconstruct import read_model
+from colmask.sparse.two_view_graph import diagnose
 
 FUZZ = settings(
     max_examples=60, deadline=2000, derandomize=True,
@@ -480,7 +481,8 @@ def test_database_values_the_graph_diagnosis_reads(database, tmp_path, data):
 
 
 def _json_readers():
-    from colmask import compare_tables, run_report
+    from colmask.compare import tables as compare_tables
+    from colmask.reports import run_report
 
     return {
         "binary_io.read_json": read_json,

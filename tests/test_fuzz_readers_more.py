@@ -21,19 +21,23 @@ import pytest
 from fakes import stand_in
 from fakes.scenes import build_plane_workspace
 
-from colmask import compare, compare_tables, depth_filters, pipeline, run_report
-from colmask.binary_io import read_json
-from colmask.dense.builtin import STATE, PatchMatchBackend
-from colmask.dense.patchmatch import PRESETS
-from colmask.dense.ply import write_ply
+from colmask.compare import methods as compare
+from colmask.compare import tables as compare_tables
+from colmask.dense import depth_filters
+from colmask.dense.external.apd_mvs import export_apd_input
+from colmask.dense.external.colmap_pm import write_patch_match_config
+from colmask.dense.external.openmvs import OpenMVSBackend
+from colmask.dense.patchmatch.backend import STATE, PatchMatchBackend
+from colmask.dense.patchmatch.estimator import PRESETS
 from colmask.errors import ColmaskError
-from colmask.evaluation.sparse import evaluate
-from colmask.external.apd_mvs import export_apd_input
-from colmask.external.colmap_pm import write_patch_match_config
-from colmask.external.openmvs import OpenMVSBackend
+from colmask.evaluate.sparse import evaluate
 from colmask.files import INCOMPLETE
-from colmask.mask_files import CAMERA_MASK, colmap_mask_name, write_mask
-from colmask.pipeline import RunOptions
+from colmask.io.binary import read_json
+from colmask.io.mask_files import CAMERA_MASK, colmap_mask_name, write_mask
+from colmask.io.ply import write_ply
+from colmask.pipeline import runner as pipeline
+from colmask.pipeline.runner import RunOptions
+from colmask.reports import run_report
 from colmask.synth import calibration
 from colmask.synth.figure import contact_sheet
 
@@ -85,7 +89,7 @@ def _patch_match_cfg(ws: Path, tmp: Path):
     return write_patch_match_config(ws)
 
 
-#: every reader of a COLMAP model outside colmask.sparse: (workspace, tmp) -> anything
+#: every reader of a COLMAP model outside colmask.sparse.reconstruct: (workspace, tmp) -> anything
 MODEL_READERS = {
     "filter-depth image sizes": lambda ws, tmp: depth_filters.image_sizes(ws),
     "eval sparse": lambda ws, tmp: evaluate(ws / "sparse", ws / "sparse"),

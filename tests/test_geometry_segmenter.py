@@ -11,11 +11,11 @@ import pytest
 from fakes.translating import translating_frames
 
 from colmask import plugins
-from colmask.evaluation.masks import confusion, evaluate
+from colmask.evaluate.masks import confusion, evaluate
 from colmask.images import list_images
-from colmask.masks import generate
-from colmask.segmenters._parallax import Step
-from colmask.segmenters.geometry import GeometrySegmenter, GeometryWarning
+from colmask.masks.generate import generate
+from colmask.masks.segmenters.geometry.parallax import Step
+from colmask.masks.segmenters.geometry.segmenter import GeometrySegmenter, GeometryWarning
 
 H, W = 240, 320
 PATCH = (90, 150, 130, 200)  # y0, y1, x0, x1
@@ -73,7 +73,7 @@ def test_moving_occluder_found_by_the_flow_cue(tmp_path):
 def test_scene_score_marks_moved_ground_even_beside_a_still_occluder():
     """The converse of the stillness test: textured ground that moved with the scene scores,
     within the 4 px sway tolerance of a still patch too; the patch itself never does."""
-    from colmask.segmenters._anomaly import stillness_map
+    from colmask.masks.segmenters.geometry.cues import stillness_map
 
     ground, patch = texture(H, W + 40, 1), texture(60, 70, 3)[..., ::-1]
     y0, y1, x0, x1 = PATCH[0], PATCH[0] + 60, PATCH[2], PATCH[2] + 70
@@ -97,7 +97,7 @@ def test_scene_fit_map_fits_moved_and_flat_ground_not_a_still_patch():
     """Where the dominant motion explains the colours, a flow anomaly proves nothing: on
     textured ground that moved with the scene and on flat ground (the flow of a thin
     occluder smears over it); a textured patch that stayed still does not fit."""
-    from colmask.segmenters._anomaly import scene_fit_map
+    from colmask.masks.segmenters.geometry.cues import scene_fit_map
 
     ground, patch = texture(H, W + 40, 1), texture(60, 70, 3)[..., ::-1]
     y0, y1, x0, x1 = PATCH[0], PATCH[0] + 60, PATCH[2], PATCH[2] + 70
@@ -138,7 +138,7 @@ def test_a_wrong_homography_does_not_make_the_scene_still(tmp_path, monkeypatch)
 def test_colour_snap_moves_an_offset_boundary_onto_the_occluder():
     """A cable-like dark bar over light, noisy ground, its mask 2 px too far right: the band
     is re-decided by the local class colours; where the classes look alike, labels stay."""
-    from colmask.segmenters._refine import snap_to_colour
+    from colmask.masks.segmenters.geometry.regions import snap_to_colour
 
     rng = np.random.default_rng(0)
     image = np.clip(rng.normal(170, 12, (120, 160, 3)), 0, 255).astype(np.uint8)
@@ -192,7 +192,7 @@ def test_unknown_preset_names_the_valid_ones():
 
 @pytest.mark.slow
 def test_crane_small_through_the_masks_stage(crane_small, tmp_path):
-    from colmask.masks import generate
+    from colmask.masks.generate import generate
 
     out = generate(crane_small / "images", tmp_path / "masks", segmenter="geometry")
     metrics = evaluate(out, crane_small / "gt" / "masks")
@@ -230,7 +230,7 @@ def test_plane_and_parallax_explain_a_far_layer_that_one_homography_does_not(tmp
 
 
 def test_residual_field_follows_its_matches_and_fades_to_h_without_them():
-    from colmask.segmenters._parallax import Step, identity, residual_field
+    from colmask.masks.segmenters.geometry.parallax import Step, identity, residual_field
 
     rng = np.random.default_rng(0)
     this = rng.uniform([0, 0], [160, 120], (300, 2)).astype(np.float32)  # left half only
@@ -245,7 +245,7 @@ def test_residual_field_follows_its_matches_and_fades_to_h_without_them():
 
 
 def test_flat_areas_have_no_texture_for_the_flow():
-    from colmask.segmenters._anomaly import texture as texture_map
+    from colmask.masks.segmenters.geometry.cues import texture as texture_map
 
     gray = cv2.cvtColor(texture(H, W, 2), cv2.COLOR_RGB2GRAY)
     sky = np.linspace(180, 200, W, dtype=np.float32)[None].repeat(H, 0).astype(np.uint8)
@@ -259,7 +259,7 @@ def test_a_fit_that_opencv_refuses_is_a_failed_fit_not_an_exception():
     from pathlib import Path
 
     from colmask.interfaces import MatchResult
-    from colmask.prompts import PromptOptions, analyse_pair
+    from colmask.masks.segmenters.geometry.prompts import PromptOptions, analyse_pair
 
     data = np.load(Path(__file__).parent / "data" / "magsac_raises.npz")
     p0, p1 = data["p0"], data["p1"]

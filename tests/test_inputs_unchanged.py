@@ -15,7 +15,7 @@ import pytest
 from fakes.scenes import build_plane_workspace
 
 from colmask.cli import main
-from colmask.mask_files import write_mask
+from colmask.io.mask_files import write_mask
 
 
 def tree_state(*roots: Path) -> dict[str, tuple[str, int]]:

@@ -1,7 +1,7 @@
 """Installing colmask as users do: no C compiler needed, sdist and wheel, versions shown.
 
-The native PatchMatch kernel (colmask/dense/ncc.c) is compiled on first use, never at
-install time, so a machine without ``cc`` installs the pure-Python wheel and runs the
+The native PatchMatch kernel (colmask/dense/patchmatch/kernels/ncc.c) is compiled on first
+use, never at install time, so a machine without ``cc`` installs the pure-Python wheel and runs the
 PyTorch cost instead, saying so in one line.
 """
 
@@ -75,7 +75,7 @@ def test_plugins_lists_each_component_with_its_version(capsys):
     lines = capsys.readouterr().out.splitlines()
     assert lines[0].split() == ["kind", "name", "plugin", "version", "description"]
     yolo = next(line.split() for line in lines if " yolo-box " in line)
-    assert yolo[:4] == ["segmenter", "yolo-box", "colmask.segmenters.builtin", __version__]
+    assert yolo[:4] == ["segmenter", "yolo-box", "colmask.masks.segmenters.builtin", __version__]
 
 
 def test_citation_file_names_the_paper_and_the_software():
@@ -101,12 +101,12 @@ def test_build_makes_an_sdist_and_a_pure_python_wheel(tmp_path):
     (sdist,) = (tmp_path / "dist").glob("colmask-*.tar.gz")
     with zipfile.ZipFile(wheel) as archive:
         names = set(archive.namelist())
-    assert {"colmask/dense/ncc.c", "colmask/segmenters/yolo_box.py", "colmask/cli/__init__.py"} \
-        <= names
+    assert {"colmask/dense/patchmatch/kernels/ncc.c", "colmask/masks/segmenters/yolo_box.py",
+            "colmask/cli/__init__.py"} <= names
     assert not any(n.endswith((".so", ".pyd")) for n in names)
     with tarfile.open(sdist) as archive:
         members = {m.split("/", 1)[1] for m in archive.getnames() if "/" in m}
-    assert {"pyproject.toml", "colmask/dense/ncc.c", "CITATION.cff"} <= members
+    assert {"pyproject.toml", "colmask/dense/patchmatch/kernels/ncc.c", "CITATION.cff"} <= members
 
 
 @pytest.mark.slow

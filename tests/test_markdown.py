@@ -7,7 +7,7 @@ import base64
 import cv2
 import numpy as np
 
-from colmask.markdown import fmt, image, table, to_html
+from colmask.reports.markdown import fmt, image, table, to_html
 
 
 def test_table_formats_and_aligns():

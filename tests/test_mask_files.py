@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from colmask.errors import ColmaskError
-from colmask.mask_files import (
+from colmask.io.mask_files import (
     check_openmvs_names,
     colmap_mask_name,
     find_masks,
@@ -71,7 +71,7 @@ def test_png_writes_survive_pycolmap_loaded_first(tmp_path):
     import sys
 
     code = (
-        "import colmask, pycolmap, numpy as np; from colmask.mask_files import write_mask; "
+        "import colmask, pycolmap, numpy as np; from colmask.io.mask_files import write_mask; "
         f"write_mask({str(tmp_path / 'm.png')!r}, np.ones((40, 40), bool))"
     )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)

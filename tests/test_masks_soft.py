@@ -8,8 +8,8 @@ import cv2
 import numpy as np
 import pytest
 
-from colmask.masks import SOFT, generate
-from colmask.segmenters.geometry import SOFT_KNOTS, SOFT_TABLE, soft_probability
+from colmask.masks.generate import SOFT, generate
+from colmask.masks.segmenters.geometry.segmenter import SOFT_KNOTS, SOFT_TABLE, soft_probability
 
 
 @pytest.fixture(scope="module")

@@ -14,8 +14,8 @@ import pytest
 from colmask.errors import ColmaskError
 from colmask.files import INCOMPLETE
 from colmask.images import natural_key
-from colmask.mask_files import read_mask, write_mask
-from colmask.masks import generate
+from colmask.io.mask_files import read_mask, write_mask
+from colmask.masks.generate import generate
 
 
 def _sequence(root, n=4, h=48, w=64, frame=3, sub=False):

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from colmask import plugins
-from colmask.matchers import SiftMatcher
+from colmask.masks.matchers import SiftMatcher
 
 
 def _texture(h: int, w: int, seed: int = 0) -> np.ndarray:

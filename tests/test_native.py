@@ -1,4 +1,4 @@
-"""The native matching cost (colmask/dense/ncc.c) against the PyTorch one, and its build."""
+"""The native matching cost (``kernels/ncc.c``) against the PyTorch one, and its build."""
 
 from __future__ import annotations
 
@@ -15,16 +15,16 @@ import torch
 import toy_dense_scene as toy
 
 from colmask.cli import main
-from colmask.dense import native
-from colmask.dense.builtin import PatchMatchBackend
-from colmask.dense.masks import DenseMasks
-from colmask.dense.patchmatch import (
+from colmask.dense.patchmatch.backend import PatchMatchBackend
+from colmask.dense.patchmatch.estimator import (
     PRESETS,
     FrameCache,
     PatchMatch,
     _Reference,
     resolve_kernel,
 )
+from colmask.dense.patchmatch.kernels import native
+from colmask.dense.validity import DenseMasks
 from colmask.dense.views import ViewSelectionOptions, depth_range, rank_sources
 from colmask.dense.workspace import read_workspace
 from colmask.errors import ColmaskError

@@ -14,14 +14,14 @@ import pytest
 import toy_dense_scene as toy
 from fakes.scenes import build_plane_workspace
 
-from colmask.dense.builtin import write_stereo_configs
+from colmask.dense.depth_filters import filter_depth
 from colmask.dense.fusion import FusionOptions, fuse, reference_path
-from colmask.dense.ply import read_points
+from colmask.dense.patchmatch.backend import write_stereo_configs
 from colmask.dense.workspace import read_workspace
-from colmask.depth_filters import filter_depth
-from colmask.depth_maps import depth_map_path, normal_map_path, read_array, write_array
-from colmask.mask_files import colmap_mask_name, read_mask, write_mask
-from colmask.openmvs_io import DepthData, read_dmap, write_dmap
+from colmask.io.depth_maps import depth_map_path, normal_map_path, read_array, write_array
+from colmask.io.mask_files import colmap_mask_name, read_mask, write_mask
+from colmask.io.openmvs import DepthData, read_dmap, write_dmap
+from colmask.io.ply import read_points
 
 
 def _spoil(depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -1,7 +1,7 @@
 """OpenMVS ``.dmap`` I/O and the ``openmvs`` depth filter, on files packed by hand.
 
 The writer here packs bytes field by field from ../shared/notes/colmap-openmvs.md,
-independently of colmask.openmvs_io, so a layout mistake in colmask cannot
+independently of colmask.io.openmvs, so a layout mistake in colmask cannot
 cancel out in a round trip.
 """
 
@@ -14,10 +14,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from colmask.depth_filters import filter_depth, mask_to_depth_size
+from colmask.dense.depth_filters import filter_depth, mask_to_depth_size
 from colmask.errors import ColmaskError
-from colmask.mask_files import read_mask, write_mask
-from colmask.openmvs_io import HAS_CONF, HAS_DEPTH, HAS_NORMAL, HAS_VIEWS, encode_dmap, read_dmap
+from colmask.io.mask_files import read_mask, write_mask
+from colmask.io.openmvs import HAS_CONF, HAS_DEPTH, HAS_NORMAL, HAS_VIEWS, encode_dmap, read_dmap
 
 IMAGE_W, IMAGE_H, DEPTH_W, DEPTH_H = 40, 30, 20, 15
 

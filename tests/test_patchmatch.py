@@ -15,9 +15,8 @@ import toy_dense_scene as toy
 
 from colmask.cli import main
 from colmask.dense import run
-from colmask.dense.builtin import PatchMatchBackend, read_result
-from colmask.dense.masks import MASK_MARGIN, DenseMasks
-from colmask.dense.patchmatch import (
+from colmask.dense.patchmatch.backend import PatchMatchBackend, read_result
+from colmask.dense.patchmatch.estimator import (
     PRESETS,
     FrameCache,
     PatchMatch,
@@ -29,11 +28,12 @@ from colmask.dense.patchmatch import (
     smooth_normals,
     window_offsets,
 )
+from colmask.dense.validity import MASK_MARGIN, DenseMasks
 from colmask.dense.views import ViewSelectionOptions, depth_range, rank_sources
 from colmask.dense.workspace import read_workspace
-from colmask.depth_maps import depth_map_path, read_array
 from colmask.errors import ColmaskError
-from colmask.report import peak_rss_mib
+from colmask.io.depth_maps import depth_map_path, read_array
+from colmask.reports.timing import peak_rss_mib
 
 #: small and quick, but every stage present (two scales, deformable, geometric pass)
 QUICK = dataclasses.replace(
@@ -381,7 +381,7 @@ def test_busy_cores_sees_a_spinning_process():
     import sys
     import time
 
-    from colmask.dense.builtin import busy_cores
+    from colmask.dense.patchmatch.backend import busy_cores
 
     spinner = subprocess.Popen([sys.executable, "-c", "while True: pass"])
     try:
@@ -393,7 +393,7 @@ def test_busy_cores_sees_a_spinning_process():
 
 
 def test_parallelism_follows_cores_and_load(monkeypatch):
-    import colmask.dense.builtin as builtin
+    import colmask.dense.patchmatch.backend as builtin
 
     cpu = torch.device("cpu")
     monkeypatch.setattr(builtin, "cpu_cores", lambda: 2)

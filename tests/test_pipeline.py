@@ -6,10 +6,11 @@ import json
 
 import pytest
 
-from colmask import pipeline, run_report
 from colmask.errors import ColmaskError
 from colmask.files import INCOMPLETE
-from colmask.pipeline import RunOptions
+from colmask.pipeline import runner as pipeline
+from colmask.pipeline.runner import RunOptions
+from colmask.reports import run_report
 
 
 @pytest.fixture(scope="module")

@@ -53,7 +53,7 @@ def _patch_entry_points(monkeypatch, eps):
 def test_builtins_are_registered_through_the_hooks():
     reg = plugins.registry()
     assert {"none", "folder"} <= set(reg["segmenter"])
-    assert reg["segmenter"]["none"].plugin == "colmask.segmenters.builtin"
+    assert reg["segmenter"]["none"].plugin == "colmask.masks.segmenters.builtin"
     assert set(reg) == {"segmenter", "matcher", "mvs_backend", "depth_filter"}
 
 
@@ -152,7 +152,7 @@ def test_broken_plugin_warns_and_colmask_keeps_working(monkeypatch):
 def test_import_colmask_loads_no_plugins():
     code = (
         "import sys, colmask, colmask.plugins as p; "
-        "assert p._pm is None; assert 'colmask.segmenters.builtin' not in sys.modules; "
+        "assert p._pm is None; assert 'colmask.masks.segmenters.builtin' not in sys.modules; "
         "assert 'torch' not in sys.modules"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
@@ -169,4 +169,4 @@ def test_plugins_command_lists_builtins():
     out = subprocess.run(
         [sys.executable, "-m", "colmask", "plugins"], capture_output=True, text=True, check=True
     ).stdout
-    assert "segmenter" in out and "folder" in out and "colmask.segmenters.builtin" in out
+    assert "segmenter" in out and "folder" in out and "colmask.masks.segmenters.builtin" in out

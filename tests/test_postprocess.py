@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from colmask import postprocess as pp
+from colmask.masks import postprocess as pp
 
 
 def _frames(n=4, h=60, w=80, frame=0, seed=0):

@@ -16,8 +16,8 @@ import pytest
 from fakes.translating import translating_frames
 
 from colmask.images import list_images
-from colmask.matchers import SiftMatcher
-from colmask.prompts import (
+from colmask.masks.matchers import SiftMatcher
+from colmask.masks.segmenters.geometry.prompts import (
     PRESETS,
     PromptOptions,
     aggregate,

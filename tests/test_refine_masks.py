@@ -1,4 +1,4 @@
-"""Pose-aware mask refinement (colmask.refine_masks): a toy scene with a true sparse model."""
+"""Pose-aware mask refinement (colmask.masks.refine): a toy scene with a true sparse model."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from toy_dense_scene import build
 
 from colmask.cli import main
 from colmask.errors import ColmaskError
-from colmask.refine_masks import RefineOptions, refine, refine_image
+from colmask.masks.refine import RefineOptions, refine, refine_image
 
 
 @pytest.fixture(scope="module")
@@ -86,7 +86,7 @@ def test_run_refine_masks_end_to_end(tmp_path):
     """`colmask run --refine-masks` on a 12-frame crane whose masks also hide a block of
     ground: the refined masks free most of it, SfM runs again with them, and the dense
     stage reads them."""
-    from colmask import pipeline
+    from colmask.pipeline import runner as pipeline
     from colmask.synth import calibration, generate
 
     scene = generate(tmp_path / "scene", preset="crane-small", seed=0, frames=12,
@@ -127,7 +127,7 @@ def test_run_refine_masks_end_to_end(tmp_path):
 
 
 def test_refine_masks_needs_masked_sfm(tmp_path):
-    from colmask import pipeline
+    from colmask.pipeline import runner as pipeline
     from colmask.synth import generate
 
     scene = generate(tmp_path / "scene", preset="crane-small", seed=0, frames=4,

@@ -21,10 +21,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from colmask import pipeline
-from colmask.depth_maps import read_array
 from colmask.files import INCOMPLETE, LOCK_SUFFIX, lock_path
-from colmask.masks import REPORT as MASKS_REPORT
+from colmask.io.depth_maps import read_array
+from colmask.masks.generate import REPORT as MASKS_REPORT
+from colmask.pipeline import runner as pipeline
 
 pytestmark = pytest.mark.slow
 
@@ -168,7 +168,8 @@ def test_a_run_killed_at_a_random_point_of_a_stage_resumes_to_an_uninterrupted_r
 #: that stage as finished: the narrowest window, which random points all but never hit
 KILL_AFTER = """
 import os, signal, sys
-from colmask import masks, sparse
+from colmask.masks import generate as masks
+from colmask.sparse import reconstruct as sparse
 from colmask.cli import main
 module, name = {"masks": (masks, "generate"), "sfm": (sparse, "reconstruct")}[sys.argv.pop(1)]
 stage = getattr(module, name)

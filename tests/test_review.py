@@ -24,8 +24,8 @@ import pytest
 from colmask.cli import main
 from colmask.errors import ColmaskError
 from colmask.files import write_json
-from colmask.mask_files import CAMERA_MASK, write_mask
-from colmask.review import collect, render, write
+from colmask.io.mask_files import CAMERA_MASK, write_mask
+from colmask.reports.review import collect, render, write
 
 H, W = 60, 80
 

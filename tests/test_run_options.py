@@ -16,7 +16,7 @@ from colmask.errors import ColmaskError
 from colmask.hookspecs import hookimpl
 from colmask.images import list_images
 from colmask.interfaces import Segmentation, Segmenter
-from colmask.pipeline import RunOptions, check_options
+from colmask.pipeline.runner import RunOptions, check_options
 
 
 @pytest.fixture

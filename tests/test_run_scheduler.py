@@ -14,10 +14,10 @@ import cv2
 import numpy as np
 import pytest
 
-from colmask import pipeline
 from colmask.files import INCOMPLETE
-from colmask.masks import generate as masks
-from colmask.pipeline import RunOptions
+from colmask.masks.generate import generate as masks
+from colmask.pipeline import runner as pipeline
+from colmask.pipeline.runner import RunOptions
 
 
 @pytest.fixture(scope="module")

@@ -11,10 +11,10 @@ from pathlib import Path
 
 import pytest
 
-from colmask import pipeline
 from colmask.errors import ColmaskError
 from colmask.files import INCOMPLETE
-from colmask.pipeline import RunOptions
+from colmask.pipeline import runner as pipeline
+from colmask.pipeline.runner import RunOptions
 
 FINISHED = {"options": {}, "finished": True}
 

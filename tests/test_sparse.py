@@ -12,10 +12,11 @@ import numpy as np
 import pycolmap
 import pytest
 
-from colmask import sparse, synth
+from colmask import synth
 from colmask.errors import ColmaskError
-from colmask.mask_files import read_mask, write_mask
-from colmask.sparse import PRESETS, parse_camera_params, reconstruct
+from colmask.io.mask_files import read_mask, write_mask
+from colmask.sparse import reconstruct as sparse
+from colmask.sparse.reconstruct import PRESETS, parse_camera_params, reconstruct
 
 REPORT_KEYS = {"input_images", "registered_images", "points3D", "mean_track_length",
                "mean_reprojection_error_px", "seconds", "two_view_graph"}
@@ -165,7 +166,7 @@ def test_crane_small_registers_with_masks(crane_runs):
     assert report["status"] == "ok"
     assert report["registered_images"] >= 0.9 * report["input_images"]
     assert report["two_view_graph"]["components"] >= 1
-    from colmask.evaluation.sparse import evaluate
+    from colmask.evaluate.sparse import evaluate
 
     result = evaluate(masked / "sparse" / "0", crane / "gt" / "sparse")
     assert result["fraction_registered"] >= 0.9

@@ -10,7 +10,7 @@ import numpy as np
 import pycolmap
 import pytest
 
-from colmask.two_view_graph import diagnose, plot_boundaries
+from colmask.sparse.two_view_graph import diagnose, plot_boundaries
 
 
 def graph_database(path, names, edges):

@@ -16,8 +16,8 @@ import pytest
 
 from colmask.errors import ColmaskError
 from colmask.images import list_images, read_image
-from colmask.mask_files import read_mask
-from colmask.postprocess import common_border_mask
+from colmask.io.mask_files import read_mask
+from colmask.masks.postprocess import common_border_mask
 from colmask.synth import PRESETS, build_world, frame_name, generate
 from colmask.synth.mesh import concat
 from colmask.synth.presets import resolve

@@ -8,8 +8,8 @@ import pycolmap
 import pytest
 
 from colmask.errors import ColmaskError
-from colmask.mask_files import read_mask, write_mask
-from colmask.undistort import undistort_mask, undistort_masks
+from colmask.io.mask_files import read_mask, write_mask
+from colmask.sparse.undistort import undistort_mask, undistort_masks
 
 
 def _camera(model: str, params: list[float], size=(320, 240)) -> pycolmap.Camera:

@@ -18,9 +18,9 @@ import numpy as np
 import pytest
 
 from colmask import files
-from colmask.depth_maps import read_array, write_array
 from colmask.errors import ColmaskError
-from colmask.mask_files import read_mask, write_mask
+from colmask.io.depth_maps import read_array, write_array
+from colmask.io.mask_files import read_mask, write_mask
 
 
 def _enospc(*args, **kwargs):

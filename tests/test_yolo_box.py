@@ -16,9 +16,9 @@ import torch
 from colmask.cli import main
 from colmask.errors import ColmaskError
 from colmask.images import list_images
-from colmask.mask_files import read_mask
-from colmask.segmenters.darknet import DarknetModel, parse_cfg
-from colmask.segmenters.yolo_box import COCO_NAMES, YoloBoxSegmenter, decode, fill_boxes
+from colmask.io.mask_files import read_mask
+from colmask.masks.segmenters.darknet import DarknetModel, parse_cfg
+from colmask.masks.segmenters.yolo_box import COCO_NAMES, YoloBoxSegmenter, decode, fill_boxes
 
 ROOT = Path(__file__).resolve().parents[1]
 FILES = ("yolov3-tiny.weights", "yolov3-tiny.cfg", "coco.names")

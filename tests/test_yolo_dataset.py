@@ -13,8 +13,8 @@ import pytest
 from colmask.cli import main
 from colmask.errors import ColmaskError
 from colmask.files import INCOMPLETE
-from colmask.mask_files import CAMERA_MASK, write_mask
-from colmask.yolo_dataset import (
+from colmask.io.mask_files import CAMERA_MASK, write_mask
+from colmask.io.yolo_dataset import (
     YoloExportOptions,
     boxes_from_mask,
     export,

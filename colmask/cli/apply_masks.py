@@ -29,7 +29,7 @@ def add_parser(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     import json
 
-    from colmask.colmap_db import apply_masks
+    from colmask.sparse.database import apply_masks
 
     out = apply_masks(args.database, args.masks, args.out, overwrite=args.overwrite)
     report = json.loads(out.with_name(out.name + ".report.json").read_text())

@@ -42,7 +42,7 @@ def add_parser(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from colmask import batch
+    from colmask.pipeline import batch
 
     rows = batch.run(args.manifest, args.out, jobs=args.jobs, scheduler=args.scheduler,
                      overwrite=args.overwrite)

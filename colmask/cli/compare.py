@@ -35,7 +35,7 @@ def _tolerances(text: str) -> tuple[float, ...]:
 
 
 def add_parser(subparsers) -> None:
-    from colmask.compare import ABLATIONS
+    from colmask.compare.methods import ABLATIONS
 
     parser = subparsers.add_parser(
         "compare", help="one pipeline run per mask generator, under identical settings, and "
@@ -94,7 +94,7 @@ def add_parser(subparsers) -> None:
 
 def base_options(args: argparse.Namespace):
     """The RunOptions every compared method shares; ``device`` is the MVS stage's."""
-    from colmask.pipeline import RunOptions
+    from colmask.pipeline.runner import RunOptions
 
     return RunOptions(
         mask_preset=args.mask_preset, sfm_preset=args.sfm_preset, mvs_preset=args.mvs_preset,
@@ -104,8 +104,8 @@ def base_options(args: argparse.Namespace):
 
 
 def run(args: argparse.Namespace) -> int:
-    from colmask.binary_io import read_json
-    from colmask.compare import COMPARE_JSON, compare
+    from colmask.compare.methods import COMPARE_JSON, compare
+    from colmask.io.binary import read_json
 
     report = compare(
         args.images, args.out, args.segmenters, gt=args.gt, ablation=args.ablation,

@@ -10,7 +10,7 @@ from colmask.cli.common import HelpFormatter, add_json
 
 
 def add_parser(subparsers) -> None:
-    from colmask.evaluation.dense import DEFAULT_TOLERANCES
+    from colmask.evaluate.dense import DEFAULT_TOLERANCES
 
     parser = subparsers.add_parser(
         "dense",
@@ -21,7 +21,7 @@ def add_parser(subparsers) -> None:
         "(within the middle tolerance of them, farther from the scene) and far from any "
         "true surface; with --masks (ground-truth masks), the points fused from masked "
         "pixels and those of them off the surface, read from the reference pixels colmask "
-        "fuse writes beside the cloud (CLOUD.ref.npz). Definitions: colmask.evaluation.dense.",
+        "fuse writes beside the cloud (CLOUD.ref.npz). Definitions: colmask.evaluate.dense.",
         formatter_class=HelpFormatter,
     )
     parser.add_argument("cloud", type=Path, help="fused point cloud (PLY)")
@@ -41,7 +41,7 @@ def add_parser(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from colmask.evaluation.dense import evaluate
+    from colmask.evaluate.dense import evaluate
     from colmask.files import write_json
 
     result = evaluate(args.cloud, args.gt, args.occluder, args.tolerances, args.masks)

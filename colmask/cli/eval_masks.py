@@ -15,7 +15,7 @@ def add_parser(subparsers) -> None:
         "(COLMAP naming and polarity: 0 = occluder/invalid). Metrics are on the occluder "
         "class: per-image means mIoU, mDice, mPrecision, mRecall; micro_IoU from pooled "
         "counts; pixel_accuracy. Definitions, empty-mask cases included: "
-        "colmask.evaluation.masks.",
+        "colmask.evaluate.masks.",
         formatter_class=HelpFormatter,
     )
     parser.add_argument("pred", type=Path, help="folder of predicted masks")
@@ -28,7 +28,7 @@ def add_parser(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from colmask.evaluation.masks import METRIC_KEYS, evaluate
+    from colmask.evaluate.masks import METRIC_KEYS, evaluate
     from colmask.files import write_json
 
     result = evaluate(args.pred, args.gt, ignore=args.ignore)

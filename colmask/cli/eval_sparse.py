@@ -14,7 +14,7 @@ def add_parser(subparsers) -> None:
         description="Match images by name, align MODEL to GT_MODEL by a robust Sim(3) on "
         "camera centres, and report the fraction of ground-truth images registered, rotation "
         "errors (deg) and camera-centre errors, absolute and relative to the scene extent. "
-        "Definitions: colmask.evaluation.sparse.",
+        "Definitions: colmask.evaluate.sparse.",
     )
     parser.add_argument("model", type=Path, help="COLMAP model folder (e.g. WORK/sparse/0)")
     parser.add_argument("gt_model", type=Path, help="ground-truth COLMAP model folder")
@@ -23,7 +23,7 @@ def add_parser(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from colmask.evaluation.sparse import evaluate
+    from colmask.evaluate.sparse import evaluate
     from colmask.files import write_json
 
     result = evaluate(args.model, args.gt_model)

@@ -8,7 +8,7 @@ from colmask.cli.common import add_output
 
 
 def add_parser(subparsers) -> None:
-    from colmask.exports import FORMATS
+    from colmask.io.exports import FORMATS
 
     formats = "; ".join(f"{f.name}: {f.help}" for f in FORMATS.values())
     parser = subparsers.add_parser(
@@ -31,9 +31,9 @@ def add_parser(subparsers) -> None:
 
 
 def add_format(parser, *, required: bool, default: str | None = None) -> None:
-    """``--format``, checked by :func:`colmask.exports.get_format` (which names the known
+    """``--format``, checked by :func:`colmask.io.exports.get_format` (which names the known
     ones) rather than by argparse, so a typo gets colmask's one-line error."""
-    from colmask.exports import FORMATS
+    from colmask.io.exports import FORMATS
 
     parser.add_argument(
         "--format", required=required, default=default, metavar="F",
@@ -43,8 +43,8 @@ def add_format(parser, *, required: bool, default: str | None = None) -> None:
 
 
 def run(args) -> int:
-    from colmask.exports import export
     from colmask.files import output_lock
+    from colmask.io.exports import export
 
     with output_lock(args.out):
         out = export(args.masks, args.images, args.out, fmt=args.format, overwrite=args.overwrite)

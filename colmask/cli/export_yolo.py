@@ -8,7 +8,7 @@ from colmask.cli.common import add_output, add_preset
 
 
 def add_parser(subparsers) -> None:
-    from colmask.yolo_dataset import PRESETS
+    from colmask.io.yolo_dataset import PRESETS
 
     parser = subparsers.add_parser(
         "export-yolo",
@@ -35,7 +35,7 @@ def add_parser(subparsers) -> None:
 def run(args) -> int:
     from dataclasses import replace
 
-    from colmask.yolo_dataset import PRESETS, export
+    from colmask.io.yolo_dataset import PRESETS, export
 
     overrides = {
         "val_fraction": args.val_fraction, "seed": args.seed, "class_name": args.class_name,

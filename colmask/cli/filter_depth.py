@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from colmask.cli.common import HelpFormatter, add_output
-from colmask.mask_files import FORMATS
+from colmask.io.mask_files import FORMATS
 
 
 def add_parser(subparsers) -> None:
@@ -36,7 +36,7 @@ def add_parser(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from colmask.depth_filters import filter_depth
+    from colmask.dense.depth_filters import filter_depth
 
     out = filter_depth(
         args.dense, args.masks, args.out, fmt=args.format, in_place=args.in_place,

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from colmask.cli.common import add_output
 from colmask.errors import ColmaskError
-from colmask.mask_files import FORMATS
+from colmask.io.mask_files import FORMATS
 
 
 def parse_options(pairs: list[str]) -> dict[str, object]:
@@ -96,9 +96,9 @@ def add_parser(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from colmask.exports import export, get_format, preflight
     from colmask.files import output_lock
-    from colmask.masks import generate
+    from colmask.io.exports import export, get_format, preflight
+    from colmask.masks.generate import generate
 
     get_format(args.format)  # an unknown format is refused before any work
     native = args.format in FORMATS  # the mask stage's own namings

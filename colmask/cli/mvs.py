@@ -10,7 +10,7 @@ from colmask.cli.common import HelpFormatter, add_mask_margin, add_overwrite, ad
 
 
 def add_parser(subparsers) -> None:
-    from colmask.dense.patchmatch import KERNELS, PRESETS
+    from colmask.dense.patchmatch.estimator import KERNELS, PRESETS
 
     parser = subparsers.add_parser(
         "mvs",

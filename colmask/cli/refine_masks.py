@@ -26,7 +26,7 @@ def add_parser(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from colmask.refine_masks import refine
+    from colmask.masks.refine import refine
 
     report = refine(args.masks, args.images, args.model, args.out, overwrite=args.overwrite)
     print(f"wrote {args.out}: {report['registered']}/{report['images']} images registered, "

@@ -30,7 +30,7 @@ def add_parser(subparsers) -> None:
 def run(args) -> int:
     from colmask.errors import ColmaskError
     from colmask.files import output_lock
-    from colmask.review import ReviewOptions, write
+    from colmask.reports.review import ReviewOptions, write
 
     options = ReviewOptions()
     if args.max_side is not None:

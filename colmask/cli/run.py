@@ -58,7 +58,7 @@ def add_parser(subparsers) -> None:
 
 
 def run_options(args: argparse.Namespace, **overrides):
-    from colmask.pipeline import RunOptions
+    from colmask.pipeline.runner import RunOptions
 
     settings = dict(
         segmenter=args.segmenter, segmenter_options=segmenter_options(args),
@@ -72,7 +72,8 @@ def run_options(args: argparse.Namespace, **overrides):
 
 
 def run(args: argparse.Namespace) -> int:
-    from colmask import pipeline, run_report
+    from colmask.pipeline import runner as pipeline
+    from colmask.reports import run_report
 
     options = run_options(
         args, sparse_masks=not args.no_sparse_masks, dense_masks=not args.no_dense_masks,

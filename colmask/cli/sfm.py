@@ -9,7 +9,7 @@ from colmask.cli.common import add_output
 
 
 def add_parser(subparsers) -> None:
-    from colmask.sparse import PRESETS
+    from colmask.sparse.reconstruct import PRESETS
 
     parser = subparsers.add_parser(
         "sfm", help="sparse reconstruction with COLMAP, masks applied to features and matches",
@@ -42,7 +42,7 @@ def run(args: argparse.Namespace) -> int:
     import json
 
     from colmask.files import output_lock
-    from colmask.sparse import reconstruct
+    from colmask.sparse.reconstruct import reconstruct
 
     with output_lock(args.out):
         work = reconstruct(

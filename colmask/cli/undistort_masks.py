@@ -26,7 +26,7 @@ def add_parser(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from colmask.undistort import undistort_masks
+    from colmask.sparse.undistort import undistort_masks
 
     out = undistort_masks(args.dense, args.masks, args.model, out=args.out,
                           overwrite=args.overwrite)

@@ -53,7 +53,7 @@ def make_backend(
     the backend to torch.compile its matching cost; ``seed`` is the base of the built-in
     backend's per-image random seeds (another seed shows the run-to-run spread);
     ``mask_margin`` how far the built-in backend grows the masks' occluders, px at a
-    640 px longest side (default ``colmask.dense.masks.MASK_MARGIN``);
+    640 px longest side (default ``colmask.dense.validity.MASK_MARGIN``);
     ``normal_smoothing`` its normal smoothing radius, px at the matching scale (default
     the preset's; 0 = the planes' own normals); ``kernel`` its matching cost's implementation
     (``auto``, ``native`` or ``torch``; default ``auto``: native on the CPU where it builds);

@@ -40,15 +40,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from colmask.dense.masks import MASK_MARGIN, DenseMasks
-from colmask.dense.ply import write_ply
+from colmask.dense.validity import MASK_MARGIN, DenseMasks
 from colmask.dense.views import ViewSelectionOptions, rank_sources
 from colmask.dense.workspace import View, read_workspace
-from colmask.depth_maps import depth_map_path, normal_map_path, read_array
 from colmask.errors import ColmaskError
 from colmask.files import atomic_path, refuse_existing_file, write_json
+from colmask.io.depth_maps import depth_map_path, normal_map_path, read_array
+from colmask.io.ply import write_ply
 from colmask.progress import progress
-from colmask.report import StageTimer, peak_rss_mib
+from colmask.reports.timing import StageTimer, peak_rss_mib
 
 
 @dataclass(frozen=True, kw_only=True)

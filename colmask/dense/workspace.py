@@ -15,7 +15,7 @@ import numpy as np
 
 from colmask.errors import ColmaskError
 from colmask.images import read_image
-from colmask.mask_files import colmap_mask_name, read_mask
+from colmask.io.mask_files import colmap_mask_name, read_mask
 
 PINHOLE_MODELS = ("PINHOLE", "SIMPLE_PINHOLE")
 
@@ -122,7 +122,9 @@ def find_model(root: Path) -> Path:
 
 def read_workspace(root: str | Path) -> Workspace:
     """Read ``root/sparse`` and check ``root/images``; raises naming what is missing."""
-    from colmask.sparse import read_model  # sparse imports the dense stage's undistortion
+    from colmask.sparse.reconstruct import (
+        read_model,  # sparse imports the dense stage's undistortion
+    )
 
     root = Path(root)
     if not root.is_dir():

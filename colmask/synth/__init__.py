@@ -20,8 +20,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from colmask.binary_io import read_json
 from colmask.errors import ColmaskError
+from colmask.io.binary import read_json
 from colmask.synth.presets import PRESETS, SynthOptions
 
 __all__ = ["PRESETS", "SynthOptions", "World", "build_world", "calibration", "frame_name",

@@ -7,10 +7,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from colmask.binary_io import read_json
 from colmask.files import write_image
 from colmask.images import read_image
-from colmask.mask_files import CAMERA_MASK, colmap_mask_name, read_mask
+from colmask.io.binary import read_json
+from colmask.io.mask_files import CAMERA_MASK, colmap_mask_name, read_mask
 
 
 def overlay(seq: Path, name: str) -> np.ndarray:

@@ -12,7 +12,7 @@ import numpy as np
 from colmask import __version__
 from colmask.errors import ColmaskError
 from colmask.files import finish_output, prepare_output, write_bytes, write_json
-from colmask.mask_files import CAMERA_MASK, colmap_mask_name, write_mask
+from colmask.io.mask_files import CAMERA_MASK, colmap_mask_name, write_mask
 from colmask.progress import progress
 from colmask.synth import imaging
 from colmask.synth.camera_path import (

@@ -14,8 +14,8 @@ import cv2
 import numpy as np
 import pycolmap
 
-from colmask.depth_maps import depth_map_path, normal_map_path, write_array
-from colmask.mask_files import colmap_mask_name, write_mask
+from colmask.io.depth_maps import depth_map_path, normal_map_path, write_array
+from colmask.io.mask_files import colmap_mask_name, write_mask
 
 
 @dataclass

@@ -12,8 +12,8 @@ Confidence (``MatchResult.confidence``): LightGlue's matching score, the
 product of both points' matchability and their assignment probability, in
 [0, 1] (clipped for safety). LightGlue itself drops matches scoring below
 ``filter_threshold`` (its default 0.1). The paper's two thresholds (Table A1)
-are applied downstream by ``colmask.prompts`` on this score, exactly as the
-paper applied them to LightGlue's: ``min_score`` 0.30 = the minimum accepted
+are applied downstream by ``colmask.masks.segmenters.geometry.prompts`` on this score,
+exactly as the paper applied them to LightGlue's: ``min_score`` 0.30 = the minimum accepted
 matching score (weaker matches are discarded), ``confidence_threshold`` 0.85 =
 the score of the matches trusted for the MAGSAC fit of F.
 """

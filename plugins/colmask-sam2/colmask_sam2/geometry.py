@@ -1,10 +1,10 @@
 """``geometry-sam2``: the paper's automatic path (section 3.2.3).
 
-Geometric anomaly prompts (``colmask.prompts``: temporal pairs, MAGSAC,
+Geometric anomaly prompts (``colmask.masks.segmenters.geometry.prompts``: temporal pairs, MAGSAC,
 grid-aggregated epipolar outliers) go into the SAM2.1 image predictor as
 positive foreground points, and SAM2 returns one binary mask per image
 (logits > 0). An image without prompts gets an empty mask. Clean-up,
-screening and the border are the caller's (``colmask.masks.generate``).
+screening and the border are the caller's (``colmask.masks.generate.generate``).
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ import numpy as np
 from colmask.errors import ColmaskError
 from colmask.images import ImageSequence
 from colmask.interfaces import Segmentation, Segmenter
-from colmask.postprocess import PRESETS as POSTPROCESS_PRESETS
+from colmask.masks.postprocess import PRESETS as POSTPROCESS_PRESETS
 from colmask_sam2 import model as sam2_model
 
 PROMPT_MODES = ("joint", "per-point")
@@ -53,7 +53,7 @@ class GeometrySam2Segmenter(Segmenter):
         device: str | None = None,  # cpu / cuda; default cuda when present
         matcher: str = "sift",  # the prompts' matcher (colmask plugins list: sift, lightglue)
         matcher_options: dict[str, Any] | str | None = None,  # its options (a dict or JSON)
-        preset: str = "paper",  # colmask.prompts.PRESETS name (paper = Table A1)
+        preset: str = "paper",  # geometry.prompts.PRESETS name (paper = Table A1)
         prompt_mode: str = "joint",  # joint: all points -> one mask (paper); per-point: union
         **prompt_overrides: Any,  # PromptOptions fields, e.g. grid=False (the no-grid ablation)
     ) -> None:
@@ -92,7 +92,7 @@ class GeometrySam2Segmenter(Segmenter):
         return self._predictor
 
     def prompt_options(self):
-        from colmask import prompts
+        from colmask.masks.segmenters.geometry import prompts
 
         if self.preset not in prompts.PRESETS:
             raise ColmaskError(
@@ -143,7 +143,7 @@ class GeometrySam2Segmenter(Segmenter):
 
     def segment(self, sequence: ImageSequence) -> Iterator[Segmentation]:
         from colmask import plugins
-        from colmask.prompts import sequence_prompts
+        from colmask.masks.segmenters.geometry.prompts import sequence_prompts
 
         options = self.prompt_options()
         matcher = plugins.get("matcher", self.matcher_name)(**self.matcher_options)

@@ -29,7 +29,7 @@ import numpy as np
 from colmask.errors import ColmaskError
 from colmask.images import ImageSequence
 from colmask.interfaces import Segmentation, Segmenter
-from colmask.postprocess import PRESETS as POSTPROCESS_PRESETS
+from colmask.masks.postprocess import PRESETS as POSTPROCESS_PRESETS
 from colmask_sam2 import model as sam2_model
 from colmask_sam2.geometry import check_points
 

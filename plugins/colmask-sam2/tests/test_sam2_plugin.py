@@ -157,7 +157,7 @@ def parallax_frames(tmp_path):
 def test_geometry_sam2_over_a_sequence_with_geometric_prompts(
     tiny_checkpoint, parallax_frames, monkeypatch
 ):
-    prompts = pytest.importorskip("colmask.prompts")
+    prompts = pytest.importorskip("colmask.masks.segmenters.geometry.prompts")
     real, expected = prompts.sequence_prompts, []
 
     def recording(*args, **kwargs):  # the real prompts, kept to compare (MAGSAC is random)
@@ -184,7 +184,7 @@ def test_geometry_sam2_over_a_sequence_with_geometric_prompts(
 
 
 def test_unknown_prompt_option_lists_the_valid_ones(tiny_checkpoint):
-    pytest.importorskip("colmask.prompts")
+    pytest.importorskip("colmask.masks.segmenters.geometry.prompts")
     with pytest.raises(ColmaskError, match="prompt options are: .*cell_size"):
         GeometrySam2Segmenter(checkpoint=tiny_checkpoint, config="t", cell_sise=16)
     segmenter = GeometrySam2Segmenter(checkpoint=tiny_checkpoint, config="t", grid=False)
@@ -253,8 +253,8 @@ def test_manual_sam2_propagates_to_every_frame_through_the_mask_stage(
     """Prompts on frame 1 only: frame 0 comes from the reverse pass, frame 2 from the forward."""
     from colmask_sam2 import plugin
 
-    from colmask import masks
-    from colmask.mask_files import read_mask
+    from colmask.io.mask_files import read_mask
+    from colmask.masks import generate as masks
 
     prompts = _write_prompts(tmp_path / "clicks.json", {"frames": [
         {"image": "frame1.png", "points": [[33, 25], [70, 50]], "labels": [1, 0]}]})

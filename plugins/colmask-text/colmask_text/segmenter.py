@@ -11,7 +11,7 @@ local folders (``HF_HUB_OFFLINE=1``, ``local_files_only``):
   GroundingDINO's usual 0.35 / 0.25 (not in the paper).
 
 The occluder is the union of the instance masks. Clean-up is Table A2's
-(``colmask.postprocess.PRESETS["text-prompt"]``), applied by the caller.
+(``colmask.masks.postprocess.PRESETS["text-prompt"]``), applied by the caller.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ import numpy as np
 from colmask.errors import ColmaskError
 from colmask.images import ImageSequence
 from colmask.interfaces import Segmentation, Segmenter
-from colmask.postprocess import PRESETS as POSTPROCESS_PRESETS
+from colmask.masks.postprocess import PRESETS as POSTPROCESS_PRESETS
 
 BACKENDS = ("auto", "sam3", "grounding-sam")
 

@@ -17,7 +17,7 @@ from colmask_text.segmenter import TextPromptSegmenter, grounding_text  # noqa: 
 
 from colmask.errors import ColmaskError  # noqa: E402
 from colmask.images import list_images  # noqa: E402
-from colmask.postprocess import PRESETS  # noqa: E402
+from colmask.masks.postprocess import PRESETS  # noqa: E402
 
 H, W = 60, 80
 

@@ -1,6 +1,6 @@
 """``yolo-box-ultralytics``: the paper's explicit detector baseline on Ultralytics YOLO
 (section 4.5, Table A2). The core ``yolo-box`` sends ``.pt`` checkpoints here; it runs
-Darknet and ONNX weights itself (``colmask.segmenters.yolo_box``).
+Darknet and ONNX weights itself (``colmask.masks.segmenters.yolo_box``).
 
 Every box that Ultralytics YOLO keeps after its confidence cut and NMS is
 filled as occluder. Table A2's inference settings are the defaults:
@@ -30,8 +30,8 @@ import numpy as np
 from colmask.errors import ColmaskError
 from colmask.images import ImageSequence
 from colmask.interfaces import Segmentation, Segmenter
-from colmask.postprocess import PRESETS as POSTPROCESS_PRESETS
-from colmask.segmenters.yolo_box import box_segmentations, fill_boxes
+from colmask.masks.postprocess import PRESETS as POSTPROCESS_PRESETS
+from colmask.masks.segmenters.yolo_box import box_segmentations, fill_boxes
 
 __all__ = ["YoloBoxSegmenter", "fill_boxes", "import_ultralytics"]
 
@@ -54,7 +54,7 @@ def import_ultralytics():
 class YoloBoxSegmenter(Segmenter):
     """Ultralytics YOLO detections -> filled boxes -> occluder masks."""
 
-    name = "yolo-box-ultralytics"  # colmask.segmenters.yolo_box.ULTRALYTICS: .pt weights
+    name = "yolo-box-ultralytics"  # colmask.masks.segmenters.yolo_box.ULTRALYTICS: .pt weights
     description = "Ultralytics YOLO boxes filled as occluders (AGPL-3.0; local .pt weights)"
     postprocess = POSTPROCESS_PRESETS["yolo-box"]
 

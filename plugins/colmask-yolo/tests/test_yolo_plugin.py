@@ -18,8 +18,8 @@ from colmask_yolo.segmenter import YoloBoxSegmenter, fill_boxes, import_ultralyt
 
 from colmask.errors import ColmaskError  # noqa: E402
 from colmask.images import list_images  # noqa: E402
-from colmask.mask_files import write_mask  # noqa: E402
-from colmask.yolo_dataset import YoloExportOptions, boxes_from_mask, export  # noqa: E402
+from colmask.io.mask_files import write_mask  # noqa: E402
+from colmask.io.yolo_dataset import YoloExportOptions, boxes_from_mask, export  # noqa: E402
 
 torch = pytest.importorskip("torch")
 
@@ -146,7 +146,7 @@ def test_export_yolo_dataset_reads_back_through_ultralytics(tmp_path):
         assert dataset.labels, subset
         for label in dataset.labels:
             name = os.path.basename(label["im_file"])
-            from colmask.mask_files import read_mask
+            from colmask.io.mask_files import read_mask
 
             truth = boxes_from_mask(~read_mask(masks / f"{name}.png"))
             cx, cy, w, h = label["bboxes"][0]

@@ -1,0 +1,1 @@
+"""Stage 5, ``colmask compare``: methods run side by side, their tables, figures and report."""

@@ -1,0 +1,81 @@
+"""``colmap``: COLMAP's PatchMatch stereo through pycolmap, then colmask's mask filter.
+
+COLMAP's PatchMatch ignores masks (colmap#2485), so as with APD-MVS, colmask
+applies them to its outputs (masked depth and normal values zeroed) and in
+fusion (``colmask fuse --masks``); the built-in backend uses them in matching.
+pycolmap's PyPI wheels have no CUDA, and ``patch_match_stereo`` needs it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from colmask.dense.depth_filters import mask_colmap_maps
+from colmask.errors import ColmaskError
+from colmask.files import write_text
+from colmask.interfaces import MVSBackend
+
+
+def require_cuda_pycolmap():
+    import pycolmap
+
+    if not getattr(pycolmap, "has_cuda", False):
+        raise ColmaskError(
+            f"the 'colmap' MVS backend needs pycolmap built with CUDA; pycolmap "
+            f"{pycolmap.__version__} here has none (PyPI wheels never do). Use the built-in "
+            "backend (--backend patchmatch), or run COLMAP's patch_match_stereo elsewhere and "
+            "apply the masks with `colmask filter-depth`"
+        )
+    return pycolmap
+
+
+def write_patch_match_config(workspace: Path) -> Path:
+    """``stereo/patch-match.cfg`` with COLMAP's automatic sources for every image, unless
+    there is one: image_undistorter writes it, other workspaces may lack it."""
+    from colmask.sparse.reconstruct import read_model
+
+    config = workspace / "stereo" / "patch-match.cfg"
+    if not config.is_file():
+        names = sorted(im.name for im in read_model(workspace / "sparse").images.values())
+        write_text(config, "".join(f"{n}\n__auto__, 20\n" for n in names))
+    return config
+
+
+class ColmapPatchMatchBackend(MVSBackend):
+    """pycolmap.patch_match_stereo (CUDA), geometric maps, then colmask's mask filter."""
+
+    name = "colmap"
+    description = "COLMAP PatchMatch stereo via pycolmap (needs CUDA); masks on outputs only"
+
+    def __init__(
+        self, *, preset: str = "paper", device: str = "cuda", overwrite: bool = False,
+        depth_range: tuple[float, float] | None = None, **options: Any,
+    ) -> None:
+        # any pycolmap.PatchMatchOptions field, e.g. max_image_size=2000, window_radius=5;
+        # ``preset`` is not mapped onto COLMAP's options (they are not the paper's method)
+        self.options = {k: v for k, v in options.items() if v is not None}
+        if depth_range is not None:
+            self.options["depth_min"], self.options["depth_max"] = depth_range
+        gpu = device.partition(":")[2]
+        if gpu:
+            self.options.setdefault("gpu_index", gpu)
+
+    def run(self, workspace: Path, masks_dir: Path | None = None) -> Path:
+        pycolmap = require_cuda_pycolmap()
+        workspace = Path(workspace)
+        options = pycolmap.PatchMatchOptions()
+        options.geom_consistency = True
+        for key, value in self.options.items():
+            if not hasattr(options, key):
+                raise ColmaskError(f"unknown COLMAP PatchMatch option {key!r}")
+            setattr(options, key, value)
+        write_patch_match_config(workspace)
+        try:
+            pycolmap.patch_match_stereo(workspace, workspace_format="COLMAP", options=options)
+        except Exception as exc:  # pycolmap raises ValueError/RuntimeError from C++ checks
+            raise ColmaskError(f"COLMAP patch_match_stereo failed on {workspace}: {exc}") from exc
+        stereo = workspace / "stereo"
+        if masks_dir is not None:
+            mask_colmap_maps(workspace, Path(masks_dir), stereo)
+        return stereo

@@ -1,0 +1,163 @@
+"""``openmvs``: OpenMVS's ``InterfaceCOLMAP`` + ``DensifyPointCloud`` with colmask's masks.
+
+Unlike COLMAP and APD-MVS, DensifyPointCloud takes masks in matching
+(``--mask-path DIR --ignore-mask-label 0``: masked pixels get depth, normal and
+confidence 0). Steps, under ``WORKSPACE/openmvs/``:
+
+1. ``colmap/``: the sparse model as text and a link to the images, so that
+   InterfaceCOLMAP never sees (and converts) depth maps already in the workspace;
+2. ``InterfaceCOLMAP -i colmap -o scene.mvs --image-folder colmap/images``;
+3. ``masks/<basename>.mask.png`` from colmask's masks (undistorted, image size);
+4. ``DensifyPointCloud scene.mvs --resolution-level 0 --remove-dmaps 0
+   [--mask-path masks --ignore-mask-label 0]``;
+5. every ``depth%04u.dmap`` (z-depth, camera-frame normals) becomes
+   ``stereo/depth_maps|normal_maps/<name>.geometric.bin``, masked once more with
+   colmask's own nearest-neighbour rule. OpenMVS's cloud stays in ``scene_dense.ply``.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from dataclasses import dataclass
+from pathlib import Path, PurePosixPath
+from typing import Any
+
+from colmask.dense.depth_filters import (
+    check_same_frame,
+    image_sizes,
+    mask_colmap_maps,
+    read_validity,
+)
+from colmask.dense.external.process import resolve_binary, run_binary
+from colmask.errors import ColmaskError
+from colmask.files import write_text
+from colmask.interfaces import MVSBackend
+from colmask.io.depth_maps import depth_map_path, normal_map_path, write_array
+from colmask.io.mask_files import (
+    OPENMVS_IGNORE_LABEL,
+    check_openmvs_names,
+    colmap_mask_name,
+    openmvs_mask_name,
+    write_mask,
+)
+from colmask.io.openmvs import list_dmaps, read_dmap
+
+ENV = "COLMASK_OPENMVS_BIN"
+
+
+@dataclass(frozen=True, kw_only=True)
+class OpenMVSOptions:
+    openmvs_bin: str | None = None  # folder of InterfaceCOLMAP, DensifyPointCloud; else $ENV, PATH
+    resolution_level: int = 0  # DensifyPointCloud --resolution-level (0 = full size; its default 1)
+    extra_args: tuple[str, ...] = ()  # appended to DensifyPointCloud's command line
+    timeout_s: float | None = None  # per binary; None = no limit
+
+
+def _binary(options: OpenMVSOptions, name: str) -> Path:
+    folder = options.openmvs_bin or os.environ.get(ENV)
+    given = str(Path(folder) / name) if folder else None
+    return resolve_binary(given, ENV, name, f"OpenMVS {name}")
+
+
+def export_masks(workspace: Path, masks_dir: Path, out: Path, names: list[str]) -> None:
+    """COLMAP-named validity masks -> ``out/<basename>.mask.png`` (0 = ignore)."""
+    check_openmvs_names(names)
+    sizes = image_sizes(workspace)
+    for name in names:
+        path = masks_dir / colmap_mask_name(name)
+        if not path.is_file():
+            raise ColmaskError(f"mask not found: {path} (DensifyPointCloud needs one per image)")
+        write_mask(out / openmvs_mask_name(name), read_validity(path, sizes[name]))
+
+
+def convert_dmaps(folder: Path, workspace: Path, names: list[str]) -> int:
+    """``folder/depth*.dmap`` -> COLMAP geometric maps, matched to ``names`` by basename."""
+    by_base = {PurePosixPath(n).name: n for n in names}
+    sizes = image_sizes(workspace)
+    dmaps = list_dmaps(folder)
+    seen = set()
+    for path in dmaps:
+        data = read_dmap(path)
+        base = PurePosixPath(data.image_path.replace("\\", "/")).name
+        name = by_base.get(base)
+        if name is None:
+            raise ColmaskError(f"{path} belongs to {data.image_path}, not an image of {workspace}")
+        if data.image_size != sizes[name]:
+            raise ColmaskError(
+                f"{path} was made for a {data.image_size[0]}x{data.image_size[1]} px image but "
+                f"{name} is {sizes[name][0]}x{sizes[name][1]} px"
+            )
+        check_same_frame(data.depth_size, data.image_size, f"depth map {path}")
+        if data.normal is None:
+            raise ColmaskError(f"{path} has no normal map (stereo fusion needs one)")
+        depth = data.depth.copy()
+        normal = data.normal.copy()
+        normal[depth <= 0] = 0
+        depth[depth <= 0] = 0
+        write_array(depth_map_path(workspace, name), depth)
+        write_array(normal_map_path(workspace, name), normal)
+        seen.add(name)
+    missing = [n for n in names if n not in seen]
+    if missing:
+        raise ColmaskError(
+            f"DensifyPointCloud left no depth map for {len(missing)} image(s) in {folder} "
+            f"(e.g. {missing[0]}); see DensifyPointCloud.stdout.log there"
+        )
+    return len(dmaps)
+
+
+class OpenMVSBackend(MVSBackend):
+    """External OpenMVS DensifyPointCloud, masks in matching and on its outputs."""
+
+    name = "openmvs"
+    description = "external OpenMVS InterfaceCOLMAP + DensifyPointCloud, --mask-path masks"
+
+    def __init__(
+        self, *, preset: str = "paper", device: str = "cuda", overwrite: bool = False,
+        depth_range: tuple[float, float] | None = None, **options: Any,
+    ) -> None:
+        # DensifyPointCloud picks its own depth range and device; its parameters go through
+        # ``extra_args``, so the common ``preset``/``device``/``depth_range`` are not used
+        options = {k: v for k, v in options.items() if v is not None}
+        if isinstance(options.get("extra_args"), str):
+            options["extra_args"] = tuple(options["extra_args"].split())
+        try:
+            self.options = OpenMVSOptions(**options)
+        except TypeError as exc:
+            raise TypeError(f"MVS backend 'openmvs': {exc}") from exc
+
+    def run(self, workspace: Path, masks_dir: Path | None = None) -> Path:
+        from colmask.sparse.reconstruct import read_model
+
+        workspace = Path(workspace)
+        interface = _binary(self.options, "InterfaceCOLMAP")
+        densify = _binary(self.options, "DensifyPointCloud")
+        work = workspace / "openmvs"
+        if work.exists():  # stale dmaps would be reused by DensifyPointCloud
+            shutil.rmtree(work)
+        colmap_dir = work / "colmap"
+        (colmap_dir / "sparse").mkdir(parents=True)
+        rec = read_model(workspace / "sparse")
+        rec.write_text(str(colmap_dir / "sparse"))
+        os.symlink((workspace / "images").resolve(), colmap_dir / "images", True)
+        names = sorted(im.name for im in rec.images.values())
+        timeout = self.options.timeout_s
+        run_binary(
+            [interface, "-i", colmap_dir, "-o", work / "scene.mvs", "--image-folder",
+             colmap_dir / "images", "-w", work],
+            "OpenMVS InterfaceCOLMAP", work, timeout_s=timeout,
+        )
+        cmd = [densify, work / "scene.mvs", "-w", work, "-o", work / "scene_dense.mvs",
+               "--resolution-level", str(self.options.resolution_level), "--remove-dmaps", "0"]
+        if masks_dir is not None:
+            export_masks(workspace, Path(masks_dir), work / "masks", names)
+            cmd += ["--mask-path", work / "masks", "--ignore-mask-label", str(OPENMVS_IGNORE_LABEL)]
+        run_binary([*cmd, *self.options.extra_args], "OpenMVS DensifyPointCloud", work,
+                   timeout_s=timeout)
+        convert_dmaps(work, workspace, names)
+        stereo = workspace / "stereo"
+        write_text(stereo / "fusion.cfg", "".join(f"{n}\n" for n in names))
+        if masks_dir is not None:
+            mask_colmap_maps(workspace, Path(masks_dir), stereo)
+        return stereo

@@ -1,0 +1,545 @@
+"""The default ``geometry`` segmenter: geometric anomalies -> occluder masks, no learned weights.
+
+Per image (sequence order, as a stream with a lag of ``still_offsets`` frames):
+
+1. sparse prompts (``prompts``): matches of both temporal pairs, the
+   dominant epipolar geometry F and homography H, weighted outliers, grid
+   cells and prompt points (recorded in ``prompts.json``);
+2. flow cue (``cues.epipolar_term``): DIS optical flow to each neighbour,
+   tested against that pair's F; the minimum over the two pairs, since an
+   occluder violates both and flow failures at the frame edge hit one;
+3. stillness cue, the second cue (``cues.stillness_map``): for frames up
+   to ``still_offsets`` away, does "this pixel did not move" explain the
+   colours better than the scene's motion H? Robustly combined over the
+   comparisons, after a first pass has removed the pixels whose scene point
+   is hidden behind the occluder in the other frame; with it the converse,
+   tight (1 px) scene score: pixels that demonstrably moved with the scene are
+   vetoed from every later step;
+4. regions (``regions``): hysteresis on max(flow, stillness), a small closing,
+   the frame border removed, and only regions that hold at least
+   ``min_votes`` sparse outliers kept (the grid's vote test on whole regions;
+   no-grid: one outlier is enough); enclosed flat holes are filled; the
+   boundary band is re-decided by local colour, twice;
+5. frames whose pairs all failed take the nearest earlier (else later) mask:
+   occluders that hang from the camera rig stay put in the image.
+
+Output is the raw occluder mask at full resolution; border, clean-up and
+screening are the caller's (``colmask.masks.generate``). Every fallback is counted in
+``info["warnings"]`` and in :meth:`GeometrySegmenter.report`.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections import Counter
+from collections.abc import Iterator
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import cv2
+import numpy as np
+
+from colmask import plugins
+from colmask.errors import ColmaskError
+from colmask.images import ImageSequence
+from colmask.interfaces import Segmentation, Segmenter
+from colmask.masks.segmenters.geometry import cues, parallax, regions
+from colmask.masks.segmenters.geometry.prompts import PRESETS as PROMPT_PRESETS
+from colmask.masks.segmenters.geometry.prompts import (
+    ImagePrompts,
+    PairGeometry,
+    PromptOptions,
+    scaled,
+    sequence_prompts,
+)
+
+
+class GeometryWarning(UserWarning):
+    """The sequence defeated the segmenter in a way the user should hear about."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class GeometryOptions:
+    """The dense stage. Lengths in working-resolution px unless said otherwise."""
+
+    prompts: PromptOptions = field(default_factory=PromptOptions)  # sparse stage (Table A1)
+    work_size: int = 640  # px, longest side at which flow and segmentation run
+    match_size: int = 800  # px, longest side for the sift matcher's detection (speed)
+    match_features: int = 2048  # sift keypoints per image (speed: SIFT dominates the stage)
+    flow_preset: str = "medium"  # DIS preset: ultrafast, fast or medium
+    flow_cue: bool = True  # dense epipolar test of the optical flow (moving occluders)
+    epipolar_low: float = 1.0  # x RANSAC threshold: epipolar term starts rising here ...
+    epipolar_high: float = 3.0  # ... and saturates here
+    flow_contrast: float = 45.0  # RGB-sum residual above which a pixel's flow is not trusted
+    flow_scene_test: bool = True  # ... nor where the scene's motion fits the colours as well
+    stationary_cue: bool = True  # second cue: photometric stillness test (docs/masks.md)
+    still_offsets: int = 4  # frames either side compared with the zero-motion hypothesis
+    still_box: int = 3  # px, residual window of the stillness test
+    still_slack: int = 3  # px, occluder sway between compared frames that still counts as still
+    still_contrast: float = 25.0  # RGB-sum residual gap that makes a pixel fully "still"
+    still_top: float = 0.5  # share of the comparisons (after the largest) a still score averages
+    scene_fit: float = 10.0  # RGB-sum residual under which the scene's motion fits a pixel
+    scene_slack: int = 1  # px, tolerance of that scene test (tight: a pixel beside a cable)
+    scene_veto: float = 0.1  # scene score above which a pixel is never occluder (1 = off)
+    parallax_sigma: float = 16.0  # px, plane + parallax: scene matches' reach (0 = H alone)
+    parallax_min_motion: float = 0.75  # share of H's motion a match must move to shape the field
+    #: the field is fitted only where H explains fewer of the epipolar inliers than this: a
+    #: near-planar scene (a crane camera over the ground) keeps H alone
+    parallax_planar: float = 0.6
+    still_self_test: bool = False  # no stillness where the patch looks alike moved (not taken)
+    flow_inside: bool = True  # no flow evidence where the scene's motion leaves the other frame
+    flow_texture: float = 1.0  # grey levels / px, 9 px mean gradient under which flow is blind
+    #: an image abstains (border-only mask) when the scene's motion explains less than this
+    #: share of its textured pixels in a neighbour (do no harm: docs/masks.md, "Abstention")
+    min_scene_explained: float = 0.65
+    anomaly_threshold: float = 0.35  # combined anomaly above which a pixel seeds a region ...
+    grow_threshold: float = 0.12  # ... which grows over connected pixels above this
+    blur_sigma: float = 1.0  # px, smoothing of the anomaly map before thresholding
+    closing: int = 5  # px, closing diameter that bridges small gaps
+    max_hole: float = 0.01  # fraction of the image: enclosed holes up to this are filled
+    snap_band: int = 2  # px, the boundary band re-decided by local colour (0 = off)
+    snap_window: int = 61  # px, window of the local class colours
+    snap_passes: int = 2  # the second pass follows the boundary the first one moved
+    edge_margin: float = 0.02  # fraction of the width: no flow evidence this close to the edge
+    support: bool = True  # keep only regions holding enough sparse outliers (the grid's test)
+    support_radius: float = 1.0  # x grid cell: an outlier this close counts for a region
+    propagate: bool = True  # frames without geometry take the nearest mask
+    #: --soft: the anomaly score mapped to the chance of an occluder (SOFT_TABLE); False =
+    #: the raw score, which benchmarks/bench_soft.py --fit calibrates
+    soft_calibrated: bool = True
+
+
+#: P(occluder | blurred anomaly score, inside the final mask or not), per score knot,
+#: linear between knots: fitted on the tuning split (crane-easy, crane-hard,
+#: crane-traffic seed 0 and DAVIS soapbox; ``python benchmarks/bench_soft.py --fit``)
+SOFT_KNOTS = (0.0, 0.06, 0.12, 0.2, 0.35, 0.5, 0.7, 1.0)
+SOFT_TABLE = {
+    True: (0.658, 0.658, 0.658, 0.658, 0.658, 0.677, 0.779, 0.917),  # inside the mask
+    False: (0.009, 0.045, 0.083, 0.123, 0.171, 0.223, 0.223, 0.35),  # outside
+}
+
+_FLOW_PRESETS = {
+    "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
+    "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
+    "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM,
+}
+
+PRESETS: dict[str, GeometryOptions] = {
+    "paper": GeometryOptions(prompts=replace(PROMPT_PRESETS["paper"], stationary_cue=True)),
+    "fast": GeometryOptions(
+        prompts=PROMPT_PRESETS["fast"], work_size=480, match_size=640, match_features=1024,
+        flow_preset="fast",
+        still_offsets=3,
+        snap_window=45,
+    ),
+}
+
+
+class GeometrySegmenter(Segmenter):
+    """Weight-free occluder masks from multi-view geometric anomalies (the default)."""
+
+    name = "geometry"
+    description = "geometric anomaly prompts, dense flow and stillness tests (no weights)"
+
+    def __init__(
+        self,
+        *,
+        preset: str = "paper",
+        matcher: str = "sift",
+        grid: bool | None = None,
+        stationary_cue: bool | None = None,
+        work_size: int | None = None,
+    ) -> None:
+        if preset not in PRESETS:
+            raise ColmaskError(f"unknown geometry preset {preset!r}; valid: {', '.join(PRESETS)}")
+        options = PRESETS[preset]
+        if grid is not None:
+            options = replace(options, prompts=replace(options.prompts, grid=bool(grid)))
+        if stationary_cue is not None:
+            cue = bool(stationary_cue)
+            options = replace(
+                options, stationary_cue=cue,
+                prompts=replace(options.prompts, stationary_cue=cue),
+            )
+        if work_size is not None:
+            options = replace(options, work_size=int(work_size))
+        if options.flow_preset not in _FLOW_PRESETS:
+            raise ColmaskError(f"unknown flow preset {options.flow_preset!r}")
+        self.options = options
+        matcher_cls = plugins.get("matcher", matcher)
+        # sift takes a detection size; other matchers bring their own defaults
+        self.matcher = (
+            matcher_cls(max_size=options.match_size, max_features=options.match_features)
+            if matcher == "sift" else matcher_cls()
+        )
+        self.warnings: Counter[str] = Counter()
+        self.pairs: Counter[str] = Counter()
+        self.comparisons: Counter[str] = Counter()  # stillness comparisons used / rejected
+        self._drift: list[np.ndarray] = []  # the scene's motion at the centre, step by step
+
+    # --- the stream ------------------------------------------------------------------------
+
+    def segment(self, sequence: ImageSequence) -> Iterator[Segmentation]:
+        o = self.options
+        width, height = sequence.size
+        self._full = (height, width)
+        self._scale = min(1.0, o.work_size / max(width, height))
+        self._work = (max(1, round(width * self._scale)), max(1, round(height * self._scale)))
+        self._flow = cues.FlowField(_FLOW_PRESETS[o.flow_preset])
+        self._prompt_options = scaled(o.prompts, width)
+        self._sequence = sequence
+        self._images: dict[int, np.ndarray] = {}  # working-size RGB frames
+        self._borders: dict[int, np.ndarray] = {}
+        self._steps: dict[tuple[int, int], parallax.Step] = {}  # scene motion a -> b = a +- 1
+        self._identity = parallax.identity(self._work)
+        self._drift = []
+        lag = max(o.still_offsets, 1) if o.stationary_cue else 1
+        pending: list[ImagePrompts] = []
+        waiting: list[Segmentation] = []  # frames before the first usable mask
+        last: np.ndarray | None = None
+        stream = sequence_prompts(sequence, self.matcher, o.prompts)
+        for prompts in _chain(stream, None):
+            if prompts is not None:
+                self._record(prompts)
+                pending.append(prompts)
+            # frame c is ready once every step H up to c + lag is known (or the stream ended)
+            while pending and (prompts is None or prompts.index >= pending[0].index + lag - 1):
+                current = pending.pop(0)
+                result = self._segment_one(current)
+                if result.info.get("geometry") is False and o.propagate:
+                    if last is None:
+                        waiting.append(result)
+                        continue
+                    result.occluder = last.copy()
+                    self._warn(result, "mask_propagated")
+                else:
+                    last = result.occluder
+                for early in waiting:  # the first usable mask, given to the frames before it
+                    early.occluder = last.copy()
+                    self._warn(early, "mask_propagated")
+                    yield early
+                waiting = []
+                yield result
+                for k in [k for k in self._images if k < current.index - lag]:
+                    del self._images[k]
+                    self._borders.pop(k, None)
+                for key in [key for key in self._steps if max(key) < current.index - lag]:
+                    del self._steps[key]
+        for early in waiting:  # no frame had geometry: empty occluders (border-only)
+            self._warn(early, "no_mask_found")
+            yield early
+        for message in self._sequence_warnings(len(sequence)):
+            warnings.warn(f"geometry segmenter: {message}", GeometryWarning, stacklevel=2)
+
+    def _sequence_warnings(self, n: int) -> list[str]:
+        """One line for each way the whole sequence defeated the segmenter (bad input)."""
+        said = []
+        total = sum(self.pairs.values())
+        failed = total - self.pairs.get("ok", 0)
+        if n < 2:
+            said.append("one image: no neighbour to compare, the mask is border-only")
+        elif total and failed > total / 2:
+            said.append(
+                f"{failed} of {total} neighbouring frame pairs do not match (featureless, "
+                "no overlap, or frames out of temporal order): masks there are propagated "
+                "or border-only"
+            )
+        if 2 <= n <= self.options.still_offsets:
+            said.append(
+                f"only {n} images: the stillness test wants {self.options.still_offsets} "
+                "neighbours on each side of a frame, and its masks are weaker with fewer"
+            )
+        reversals = _reversals(self._drift, self._prompt_options.min_dominant_motion * self._scale)
+        if reversals is not None and reversals > 1 / 3:
+            said.append(
+                f"the camera's motion reverses at {reversals:.0%} of the frames: are the "
+                "images in temporal order? (names are sorted; a shuffled sequence defeats "
+                "the temporal tests)"
+            )
+        if self.comparisons.get("static") and not self.comparisons.get("used"):
+            said.append(
+                "the camera barely moves between frames: an occluder that rides with it "
+                "cannot be told from the scene, and none was masked for stillness"
+            )
+        if self.warnings.get("abstained"):
+            said.append(
+                f"{self.warnings['abstained']} of {n} images abstained (border-only masks): "
+                f"the scene's motion explains under {self.options.min_scene_explained:.0%} "
+                "of their textured pixels (strong parallax, a moving or non-rigid scene, a "
+                "wide baseline); per-image reasons in prompts.json"
+            )
+        return said
+
+    def _record(self, prompts: ImagePrompts) -> None:
+        for pair in prompts.pairs:
+            self.pairs[pair_status(prompts, pair.other)] += pair.other > prompts.index
+            if pair.ok and pair.H_this_to_other is not None:
+                step = self._scene_step(pair)
+                self._steps[(prompts.index, pair.other)] = step
+                if pair.other == prompts.index + 1:
+                    self._drift.append(_centre_motion(step.H, self._work))
+        for key in prompts.info.get("warnings", []):
+            self.warnings[key.split(": ")[-1]] += 1
+
+    def _scene_step(self, pair: PairGeometry) -> parallax.Step:
+        """The scene's motion to ``pair.other`` in work px: H, plus for a strongly
+        non-planar pair the parallax of its scene matches (``parallax``)."""
+        s, o = self._scale, self.options
+        H = cues.to_work(pair.H_this_to_other, s, "H")
+        if not pair.inlier.any():
+            return parallax.Step(H)
+        this = (pair.points_this + 0.5) * s - 0.5
+        other = (pair.points_other + 0.5) * s - 0.5
+        by_h = cv2.perspectiveTransform(this[None].astype(np.float64), H)[0]
+        h_error = np.linalg.norm(by_h - other, axis=1)
+        if np.mean(h_error[pair.inlier] <= self._prompt_options.ransac_threshold * s) >= (
+                o.parallax_planar):
+            return parallax.Step(H)  # near-planar: H alone describes the scene
+        # matches that move much less than H predicts are the occluder candidates (a rig
+        # riding with the camera): they never shape the scene's field, at any camera speed
+        lagging = (np.linalg.norm(other - this, axis=1)
+                   < o.parallax_min_motion * np.linalg.norm(by_h - this, axis=1))
+        scene = pair.inlier & ~lagging
+        field = parallax.residual_field(this[scene], other[scene], H, self._work,
+                                         o.parallax_sigma)
+        return parallax.Step(H, field)
+
+    def _image(self, k: int) -> np.ndarray:
+        if k not in self._images:
+            image = self._sequence.read(k)
+            if (image.shape[1], image.shape[0]) != self._work:
+                image = cv2.resize(image, self._work, interpolation=cv2.INTER_AREA)
+            self._images[k] = image
+        return self._images[k]
+
+    def _border(self, k: int) -> np.ndarray:
+        """Frame k's black frame border at working size, grown a little (cached)."""
+        if k not in self._borders:
+            self._borders[k] = regions.dark_border(self._image(k))
+        return self._borders[k]
+
+    def _scene(self, c: int, k: int) -> np.ndarray | None:
+        """Where frame c's pixels go in frame k under the scene's motion, composed from the
+        adjacent steps (work px): H [3 x 3] while every step is a homography, else a
+        positions map [h x w x 2] float32; None where a step failed."""
+        step = 1 if k > c else -1
+        motions = [self._steps.get((j, j + step)) for j in range(c, k, step)]
+        if any(m is None for m in motions):
+            return None
+        if all(m.field is None for m in motions):  # a chain of homographies is one
+            H = np.eye(3)
+            for m in motions:
+                H = m.H @ H
+            return H
+        positions = self._identity
+        for m in motions:
+            positions = m.apply(positions)
+        return positions
+
+    def _stillness(self, c: int, image: np.ndarray) -> list[np.ndarray]:
+        """Frame c's combined stillness and scene scores ([h x w] float32 each), or [] without
+        motion.
+
+        A comparison whose composed H explains the colours worse than no motion
+        at all (summed scene scores below summed stillness scores) is dropped: H
+        is wrong there, across a cut or a fast slew, and would mark the whole
+        scene still. Two passes: a first estimate of the still region, then every
+        comparison again with the pixels whose scene point is hidden behind that
+        region in the other frame left out: they mismatch under the dominant
+        motion because of the occlusion, and would draw a ghost of the occluder
+        beside it.
+        """
+        o, po = self.options, self._prompt_options
+        n = len(self._sequence)
+        scores, scenes, defined, motions = [], [], [], []
+        for k in range(max(0, c - o.still_offsets), min(n, c + o.still_offsets + 1)):
+            where = None if k == c else self._scene(c, k)
+            if where is None:
+                continue
+            if parallax.median_motion(where, self._work) < po.min_dominant_motion * self._scale:
+                self.comparisons["static"] += 1
+                continue  # a camera that did not move cannot tell still from scene
+            score, inside, scene = cues.stillness_map(
+                image, self._image(k), where, o.still_box, o.still_contrast, o.still_slack,
+                other_valid=~self._border(k), scene_fit=o.scene_fit, scene_slack=o.scene_slack,
+                self_test=o.still_self_test,
+            )
+            if float(scene.sum()) < float(score.sum()):
+                self.comparisons["rejected"] += 1
+                continue
+            self.comparisons["used"] += 1
+            scores.append(score)
+            scenes.append(scene)
+            defined.append(inside)
+            motions.append(where)
+        if not scores:
+            return []
+        # the first pass only marks the still region: a plain mean over defined maps will do
+        count = np.maximum(np.sum(defined, axis=0), 1)
+        first = np.sum([np.where(d, m, 0) for m, d in zip(scores, defined, strict=True)], 0) / count
+        hidden = (first > o.anomaly_threshold).astype(np.uint8)
+        if hidden.any():
+            for j, where in enumerate(motions):
+                behind = cues.warp_to(hidden, where, self._work, nearest=True) > 0
+                defined[j] = defined[j] & ~behind
+        return [_robust_top(scores, defined, o.still_top), _robust_top(scenes, defined)]
+
+    def _warn(self, result: Segmentation, key: str) -> None:
+        result.info.setdefault("warnings", []).append(key)
+        self.warnings[key] += 1
+
+    def _segment_one(self, prompts: ImagePrompts) -> Segmentation:
+        o, po, c = self.options, self._prompt_options, prompts.index
+        image = self._image(c)
+        gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+        epi, explained = [], []
+        blind = cues.texture(gray) < o.flow_texture if o.flow_texture > 0 else None
+        for pair in prompts.pairs if o.flow_cue else []:
+            if not pair.ok or pair.F_this_to_other is None:
+                continue
+            other = self._image(pair.other)
+            flow = self._flow(gray, cv2.cvtColor(other, cv2.COLOR_RGB2GRAY))
+            F = cues.to_work(pair.F_this_to_other, self._scale, "F")
+            term = cues.epipolar_term(
+                image, other, flow, F, po.ransac_threshold * self._scale,
+                o.epipolar_low, o.epipolar_high, o.flow_contrast,
+            )
+            where, share = self._scene(c, pair.other), None
+            if where is not None:
+                fits = cues.scene_fit_map(
+                    image, other, where, o.still_box, o.scene_slack, o.scene_fit
+                )
+                valid = (~self._border(pair.other)).astype(np.uint8)
+                inside = cues.warp_to(valid, where, self._work, nearest=True) > 0
+                judged = inside & (~blind if blind is not None else True)
+                share = float(fits[judged].mean()) if judged.any() else 0.0
+                explained.append(share)
+                if o.flow_scene_test:  # both fit: the flow proves nothing
+                    term[fits] = 0.0
+                if o.flow_inside:  # no counterpart: DIS extrapolates
+                    term[~inside] = 0.0
+            if blind is not None:  # flat (sky, a white wall): the flow is interpolated there
+                term[blind] = 0.0
+            if share is not None and share < o.min_scene_explained:
+                continue  # this pair's motion model does not fit: its flow proves nothing
+            epi.append(term)
+        # abstain where no neighbour's motion model fits (one may fail across a fast slew)
+        unfit = bool(explained) and max(explained) < o.min_scene_explained
+        still = self._stillness(c, image) if o.stationary_cue and not unfit else []
+        geometry = any(p.ok for p in prompts.pairs)
+        info: dict[str, Any] = {"geometry": geometry, "maps": len(epi) + len(still)}
+        if explained:
+            info["scene_explained"] = round(max(explained), 4)
+        info["warnings"] = list(prompts.info.get("warnings", []))
+        result = Segmentation(c, np.zeros(self._full, bool), prompts.points,
+                              {**prompts.to_json(), **info})
+        if unfit:
+            # the motion model does not describe this image: no evidence it gives is sound
+            result.info["abstained"] = (
+                f"motion_model_unfit: scene explains {max(explained):.2f} of textured pixels"
+            )
+            self._warn(result, "abstained")
+            return result
+        if not geometry or (not epi and not still):
+            return result
+        # an occluder violates both pairs; flow failures (pixels leaving the view,
+        # occlusions) mostly hit one: the minimum keeps the first and drops the second
+        anomaly = np.min(epi, axis=0) if epi else np.zeros(gray.shape, np.float32)
+        if epi and o.edge_margin > 0:  # flow at the frame edge has no support on one side
+            anomaly[regions.near_edge(self._border(c), o.edge_margin * self._work[0])] = 0.0
+        # pixels that demonstrably moved with the scene never join an occluder: flow errors
+        # beside a still occluder, the ground between cable falls, closing and hole filling
+        scene = np.zeros(gray.shape, bool)
+        if still:
+            if o.scene_veto < 1:
+                scene = still[1] > o.scene_veto
+                anomaly = np.where(scene, 0.0, anomaly)
+            anomaly = np.maximum(anomaly, still[0])
+        self._last_maps = (epi, still)  # for inspection (benchmarks, figures)
+        self._last_outliers = prompts.outliers
+        if o.blur_sigma > 0:
+            anomaly = cv2.GaussianBlur(anomaly, (0, 0), o.blur_sigma)
+        candidate = regions.hysteresis(anomaly, o.anomaly_threshold, o.grow_threshold)
+        candidate = regions.close(candidate, o.closing)
+        candidate &= ~self._border(c) & ~scene
+        votes = po.min_votes if po.grid else 1
+        radius = max(2.0, o.support_radius * po.cell_size * self._scale)
+        if o.support:
+            candidate = regions.supported_regions(
+                candidate, prompts.outliers * self._scale, radius, votes
+            )
+        mask = regions.fill_holes(candidate, o.max_hole * candidate.size) & ~scene
+        free = ~self._border(c) & ~scene
+        for _ in range(o.snap_passes):
+            mask = regions.snap_to_colour(mask, image, free, o.snap_band, o.snap_window)
+        result.occluder = cv2.resize(
+            mask.astype(np.uint8), self._full[::-1], interpolation=cv2.INTER_NEAREST
+        ).astype(bool)
+        score = np.clip(anomaly, 0.0, 1.0)
+        score[self._border(c) | scene] = 0.0
+        if o.soft_calibrated:
+            score = soft_probability(score, mask)
+        result.probability = cv2.resize(score.astype(np.float32), self._full[::-1],
+                                        interpolation=cv2.INTER_LINEAR)
+        result.info["raw_candidate_ratio"] = round(float(candidate.mean()), 5)
+        return result
+
+    def report(self) -> dict[str, Any]:
+        return {"warnings": dict(self.warnings), "pairs": dict(self.pairs),
+                "still_comparisons": dict(self.comparisons)}
+
+
+def soft_probability(score: np.ndarray, inside: np.ndarray) -> np.ndarray:
+    """The chance of an occluder per pixel from its anomaly score [0, 1] and whether the
+    final mask holds it (SOFT_TABLE); [H x W] float32."""
+    return np.where(inside, np.interp(score, SOFT_KNOTS, SOFT_TABLE[True]),
+                    np.interp(score, SOFT_KNOTS, SOFT_TABLE[False])).astype(np.float32)
+
+
+def _robust_top(
+    maps: list[np.ndarray], defined: list[np.ndarray], share: float = 0.5
+) -> np.ndarray:
+    """Per pixel, over the maps defined there: the mean of the upper ``share`` after the largest.
+
+    A still occluder scores in most comparisons, whatever lies behind it; a single
+    high score is more often an artefact of one frame (its overlay, its edge).
+    Pixels defined in no map score 0.
+    """
+    stack = np.where(np.stack(defined), np.stack(maps), -1.0)
+    stack = -np.sort(-stack, axis=0)  # descending; undefined (-1) last
+    count = (stack >= 0).sum(0)
+    start = (count >= 3).astype(np.int64)  # drop the largest when there are three or more
+    take = np.maximum(1, np.ceil((count - start) * share - 1e-9).astype(np.int64))
+    csum = np.concatenate([np.zeros((1, *stack.shape[1:])), np.cumsum(np.maximum(stack, 0), 0)])
+    rows = np.indices(count.shape)
+    total = csum[start + take, rows[0], rows[1]] - csum[start, rows[0], rows[1]]
+    return np.where(count > 0, total / take, 0.0).astype(np.float32)
+
+
+def _chain(iterable, sentinel):
+    """``iterable`` followed by one ``sentinel`` (marks the end of the stream)."""
+    yield from iterable
+    yield sentinel
+
+
+def _centre_motion(H: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """[2] px: where H moves the frame's centre."""
+    centre = np.float64([[[size[0] / 2, size[1] / 2]]])
+    return (cv2.perspectiveTransform(centre, H) - centre)[0, 0]
+
+
+def _reversals(drift: list[np.ndarray], floor: float) -> float | None:
+    """Share of consecutive steps, both moving at least ``floor`` px, whose motion turns
+    by more than 90 degrees: about 0 for video, about half for shuffled frames."""
+    moving = [d for d in drift if np.hypot(*d) >= floor]
+    if len(moving) < 5:
+        return None
+    turns = [float(a @ b) < 0 for a, b in zip(moving, moving[1:], strict=False)]
+    return sum(turns) / len(turns)
+
+
+def pair_status(prompts: ImagePrompts, other: int) -> str:
+    for stats in prompts.info.get("pairs", []):
+        if other in stats["pair"]:
+            return stats["status"]
+    return "unknown"

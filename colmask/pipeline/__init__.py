@@ -1,0 +1,4 @@
+"""The whole pipeline.
+
+``colmask run`` for one sequence (``runner``) and ``colmask batch`` for many.
+"""
