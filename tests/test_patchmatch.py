@@ -15,7 +15,7 @@ import toy_dense_scene as toy
 
 from colmask.cli import main
 from colmask.dense import run
-from colmask.dense.patchmatch.backend import PatchMatchBackend, read_result
+from colmask.dense.patchmatch.backend import PatchMatchBackend
 from colmask.dense.patchmatch.estimator import (
     PRESETS,
     FrameCache,
@@ -28,6 +28,7 @@ from colmask.dense.patchmatch.estimator import (
     smooth_normals,
     window_offsets,
 )
+from colmask.dense.patchmatch.maps import read_result
 from colmask.dense.validity import MASK_MARGIN, DenseMasks
 from colmask.dense.views import ViewSelectionOptions, depth_range, rank_sources
 from colmask.dense.workspace import read_workspace
@@ -381,7 +382,7 @@ def test_busy_cores_sees_a_spinning_process():
     import sys
     import time
 
-    from colmask.dense.patchmatch.backend import busy_cores
+    from colmask.dense.patchmatch.jobs import busy_cores
 
     spinner = subprocess.Popen([sys.executable, "-c", "while True: pass"])
     try:
