@@ -31,7 +31,7 @@ from colmask.cli.compare import parse_segmenter_options
 from colmask.compare.methods import COMPARE_JSON, compare
 from colmask.compare.report import columns_of
 from colmask.compare.tables import to_markdown
-from colmask.pipeline.runner import RunOptions
+from colmask.pipeline.state import RunOptions
 
 LEARNED = ("yolo-box", "text-prompt", "geometry-sam2", "manual-sam2")
 

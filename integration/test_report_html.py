@@ -64,7 +64,7 @@ def test_report_html_renders_with_every_image(chromium, crane_small, tmp_path):
     from colmask.compare import methods as compare
     from colmask.compare import report as compare_report
     from colmask.masks import generate as masks
-    from colmask.pipeline.runner import RunOptions
+    from colmask.pipeline.state import RunOptions
 
     images, gt = crane_small / "images", crane_small / "gt"
     report = tmp_path / "report"

@@ -23,8 +23,7 @@ import pytest
 
 from colmask.cli import main
 from colmask.errors import ColmaskError
-from colmask.pipeline import batch
-from colmask.pipeline import runner as pipeline
+from colmask.pipeline import batch, layout, state
 
 
 @pytest.fixture(scope="module")
@@ -89,19 +88,19 @@ def _check_done(out: Path, rows: dict[str, dict], name: str) -> None:
     assert row["status"] == "done" and row["reason"] is None, row
     assert row["images"] == 12 and row["registered_images"] >= 10, row
     assert row["points"] > 1000 and row["seconds"]["total"] > 0 and row["wall_s"] > 0, row
-    assert pipeline.finished(out / name, pipeline.RUN_REPORT)
-    options = json.loads((out / name / pipeline.RUN_REPORT).read_text())["options"]
+    assert layout.finished(out / name, layout.RUN_REPORT)
+    options = json.loads((out / name / layout.RUN_REPORT).read_text())["options"]
     assert options["fuse_average"] is (name == "b")  # the sequence's own option
 
 
 def test_a_second_call_skips_finished_sequences(batch_done, capsys):
     manifest, out, _ = batch_done
-    before = (out / "a" / pipeline.RUN_REPORT).stat().st_mtime_ns
+    before = (out / "a" / layout.RUN_REPORT).stat().st_mtime_ns
     assert main(["batch", str(manifest), "-o", str(out)]) == 1
     rows = _rows(out)
     assert [rows[n]["status"] for n in ("a", "broken0")] == ["skipped", "failed"]
     assert rows["a"]["points"] > 1000 and rows["a"]["wall_s"] is None  # numbers kept
-    assert (out / "a" / pipeline.RUN_REPORT).stat().st_mtime_ns == before
+    assert (out / "a" / layout.RUN_REPORT).stat().st_mtime_ns == before
     printed = capsys.readouterr().out
     assert "2 sequences: 1 skipped, 1 failed" in printed and "broken0 failed: no images" in printed
 
@@ -145,7 +144,7 @@ def test_a_folder_of_sequence_folders_is_a_manifest(tmp_path):
     assert [(s.name, s.images) for s in seqs] == [
         ("s1", tmp_path / "s1" / "images"), ("s2", tmp_path / "s2" / "images"),
         ("s3", tmp_path / "s3")]
-    assert seqs[0].options == pipeline.RunOptions()
+    assert seqs[0].options == state.RunOptions()
 
 
 @pytest.mark.parametrize(("manifest", "message"), [

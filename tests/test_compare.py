@@ -24,7 +24,7 @@ from colmask.files import write_json
 from colmask.hookspecs import hookimpl
 from colmask.interfaces import Segmenter
 from colmask.io.mask_files import write_mask
-from colmask.pipeline.runner import RunOptions
+from colmask.pipeline.state import RunOptions
 
 W, H = 16, 12
 NAMES = [f"frame_{i:04d}.jpg" for i in range(4)]

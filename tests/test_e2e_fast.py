@@ -17,8 +17,9 @@ from colmask import dense
 from colmask.errors import ColmaskError
 from colmask.files import INCOMPLETE, LOCK_SUFFIX
 from colmask.io.depth_maps import depth_map_path, read_array
+from colmask.pipeline import layout
 from colmask.pipeline import runner as pipeline
-from colmask.pipeline.runner import RunOptions
+from colmask.pipeline.state import STAGES, RunOptions
 
 
 @pytest.fixture(scope="module")
@@ -55,7 +56,7 @@ def _interrupted(work: Path, tmp_path: Path) -> Path:
     copy = tmp_path / "work"
     shutil.copytree(work, copy)
     (copy / INCOMPLETE).touch()
-    (copy / pipeline.RUN_REPORT).unlink()
+    (copy / layout.RUN_REPORT).unlink()
     return copy
 
 
@@ -70,20 +71,20 @@ def test_run_writes_every_stage(work, scene):
         assert (work / path).is_file(), path
     assert not (work / INCOMPLETE).exists()
     assert not list(work.parent.rglob(f"*{LOCK_SUFFIX}"))  # every lock released
-    report = _json(work / pipeline.RUN_REPORT)
+    report = _json(work / layout.RUN_REPORT)
     assert report["images"] == 12, report
     assert report["registered_images"] >= 10 and report["points"] > 1000, report
-    state = _json(work / pipeline.RUN_STATE)["stages"]
-    assert list(state) == list(pipeline.STAGES) and all(s["finished"] for s in state.values())
+    state = _json(work / layout.RUN_STATE)["stages"]
+    assert list(state) == list(STAGES) and all(s["finished"] for s in state.values())
     assert state["depth"]["options"]["mvs_preset"] == "fast"
 
 
 def test_a_finished_run_reruns_as_nothing_and_refuses_other_options(work, scene, options):
     import dataclasses
 
-    before = (work / pipeline.RUN_REPORT).stat().st_mtime_ns
+    before = (work / layout.RUN_REPORT).stat().st_mtime_ns
     assert pipeline.run(scene / "images", work, options) == work
-    assert (work / pipeline.RUN_REPORT).stat().st_mtime_ns == before
+    assert (work / layout.RUN_REPORT).stat().st_mtime_ns == before
     with pytest.raises(ColmaskError, match="--mvs-preset 'fast' -> 'paper'"):
         pipeline.run(scene / "images", work, dataclasses.replace(options, mvs_preset="paper"))
 
@@ -95,11 +96,11 @@ def test_an_interrupted_run_redoes_the_fusion_with_its_new_options(work, scene, 
     copy = _interrupted(work, tmp_path)
     maps = _depth_maps(copy)
     pipeline.run(scene / "images", copy, dataclasses.replace(options, fuse_dynamic=False))
-    fusion = _json(copy / pipeline.FUSE_REPORT)
+    fusion = _json(copy / layout.FUSE_REPORT)
     assert fusion["options"]["dynamic"] is False
-    assert fusion["points"] > _json(work / pipeline.FUSE_REPORT)["points"]
+    assert fusion["points"] > _json(work / layout.FUSE_REPORT)["points"]
     assert _depth_maps(copy) == maps  # the depth stage was reused
-    assert _json(copy / pipeline.RUN_REPORT)["options"]["fuse_dynamic"] is False
+    assert _json(copy / layout.RUN_REPORT)["options"]["fuse_dynamic"] is False
 
 
 @pytest.mark.parametrize(("change", "named"), [
@@ -116,7 +117,7 @@ def test_an_interrupted_run_refuses_options_that_would_discard_sfm_or_depth(
     with pytest.raises(ColmaskError, match=named):
         pipeline.run(scene / "images", copy, dataclasses.replace(options, **change))
     assert (copy / "masks" / "masks_report.json").read_bytes() == masks
-    assert not (copy / pipeline.RUN_REPORT).exists()
+    assert not (copy / layout.RUN_REPORT).exists()
 
 
 def test_masks_of_other_options_are_redone_while_no_costly_stage_used_them(work, scene,
@@ -127,14 +128,14 @@ def test_masks_of_other_options_are_redone_while_no_costly_stage_used_them(work,
     for later in ("sfm", "cloud.ply", "cloud.ref.npz", "fuse_report.json"):
         path = copy / later
         shutil.rmtree(path) if path.is_dir() else path.unlink()
-    state = _json(copy / pipeline.RUN_STATE)
+    state = _json(copy / layout.RUN_STATE)
     state["stages"] = {"masks": state["stages"]["masks"]}  # killed as SfM started
-    (copy / pipeline.RUN_STATE).write_text(json.dumps(state))
+    (copy / layout.RUN_STATE).write_text(json.dumps(state))
     masks = copy / "masks" / "masks_report.json"
     before = masks.stat().st_mtime_ns
     pipeline.run(scene / "images", copy, dataclasses.replace(options, mask_preset="fast"))
     assert masks.stat().st_mtime_ns != before and _json(masks)["preset"] == "fast"
-    assert _json(copy / pipeline.RUN_REPORT)["options"]["mask_preset"] == "fast"
+    assert _json(copy / layout.RUN_REPORT)["options"]["mask_preset"] == "fast"
 
 
 def test_a_resumed_run_removes_what_a_killed_write_left(work, scene, options, tmp_path):
@@ -142,10 +143,10 @@ def test_a_resumed_run_removes_what_a_killed_write_left(work, scene, options, tm
     copy = _interrupted(work, tmp_path)
     maps = copy / "sfm" / "dense" / "stereo" / "depth_maps"
     (maps / "frame_0003.jpg.geometric.bin").unlink()
-    state = _json(copy / pipeline.RUN_STATE)
+    state = _json(copy / layout.RUN_STATE)
     state["stages"]["depth"]["finished"] = False
     del state["stages"]["fusion"]
-    (copy / pipeline.RUN_STATE).write_text(json.dumps(state))
+    (copy / layout.RUN_STATE).write_text(json.dumps(state))
     partial = [maps / ".frame_0003.jpg.geometric.bin.k2x_9abq.bin",
                copy / ".run_report.json.a1b2c3d4.json"]
     for path in partial:
@@ -153,7 +154,7 @@ def test_a_resumed_run_removes_what_a_killed_write_left(work, scene, options, tm
     pipeline.run(scene / "images", copy, options)
     assert not [p for p in partial if p.exists()]
     assert (maps / "frame_0003.jpg.geometric.bin").is_file()
-    assert _json(copy / pipeline.RUN_STATE)["stages"]["fusion"]["finished"]
+    assert _json(copy / layout.RUN_STATE)["stages"]["fusion"]["finished"]
 
 
 def test_mvs_refuses_maps_of_other_settings_and_resumes_its_own(work, tmp_path):
@@ -190,6 +191,6 @@ def test_overwrite_starts_an_interrupted_run_again(work, scene, options, tmp_pat
     other = dataclasses.replace(options, mask_preset="fast", fuse_average=True)
     pipeline.run(scene / "images", copy, other, overwrite=True)  # nothing refused
     assert not (copy / "leftover.txt").exists()
-    state = _json(copy / pipeline.RUN_STATE)["stages"]
+    state = _json(copy / layout.RUN_STATE)["stages"]
     assert state["sfm"]["options"]["mask_preset"] == "fast"
-    assert _json(copy / pipeline.FUSE_REPORT)["options"]["average"] is True
+    assert _json(copy / layout.FUSE_REPORT)["options"]["average"] is True

@@ -35,8 +35,9 @@ from colmask.files import INCOMPLETE
 from colmask.io.binary import read_json
 from colmask.io.mask_files import CAMERA_MASK, colmap_mask_name, write_mask
 from colmask.io.ply import write_ply
+from colmask.pipeline import layout
 from colmask.pipeline import runner as pipeline
-from colmask.pipeline.runner import RunOptions
+from colmask.pipeline.state import RunOptions
 from colmask.reports import run_report
 from colmask.synth import calibration
 from colmask.synth.figure import contact_sheet
@@ -132,10 +133,10 @@ def images(flat_images) -> Path:
 def test_run_refuses_a_corrupt_run_report(images, tmp_path, blob):
     work = tmp_path / "work"
     work.mkdir()
-    (work / pipeline.RUN_REPORT).write_bytes(blob)
+    (work / layout.RUN_REPORT).write_bytes(blob)
     with pytest.raises(ColmaskError) as exc:
         pipeline.run(images, work, RunOptions(segmenter="none"))
-    _one_line_naming(exc, pipeline.RUN_REPORT)
+    _one_line_naming(exc, layout.RUN_REPORT)
 
 
 @pytest.mark.parametrize("blob", CORRUPT_JSON, ids=range(len(CORRUPT_JSON)))
@@ -143,10 +144,10 @@ def test_run_refuses_a_corrupt_state_record(images, tmp_path, blob):
     work = tmp_path / "work"
     work.mkdir()
     (work / INCOMPLETE).touch()  # an interrupted run: resumed from its record
-    (work / pipeline.RUN_STATE).write_bytes(blob)
+    (work / layout.RUN_STATE).write_bytes(blob)
     with pytest.raises(ColmaskError) as exc:
         pipeline.run(images, work, RunOptions(segmenter="none"))
-    _one_line_naming(exc, pipeline.RUN_STATE)
+    _one_line_naming(exc, layout.RUN_STATE)
 
 
 @pytest.mark.parametrize("blob", [*CORRUPT_JSON, b'{"options": [1, 2]}'],
@@ -154,11 +155,11 @@ def test_run_refuses_a_corrupt_state_record(images, tmp_path, blob):
 def test_compare_refuses_a_corrupt_run_report_of_a_method(tmp_path, blob):
     work = tmp_path / "methods" / "none"
     work.mkdir(parents=True)
-    (work / pipeline.RUN_REPORT).write_bytes(blob)
+    (work / layout.RUN_REPORT).write_bytes(blob)
     method = compare.Method("none", RunOptions(segmenter="none"))
     with pytest.raises(ColmaskError) as exc:
         compare.method_state(work, method)
-    _one_line_naming(exc, pipeline.RUN_REPORT)
+    _one_line_naming(exc, layout.RUN_REPORT)
 
 
 @pytest.mark.parametrize("blob", CORRUPT_JSON, ids=range(len(CORRUPT_JSON)))

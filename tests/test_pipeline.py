@@ -8,8 +8,9 @@ import pytest
 
 from colmask.errors import ColmaskError
 from colmask.files import INCOMPLETE
+from colmask.pipeline import demo, layout
 from colmask.pipeline import runner as pipeline
-from colmask.pipeline.runner import RunOptions
+from colmask.pipeline.state import RunOptions
 from colmask.reports import run_report
 
 
@@ -73,7 +74,7 @@ def test_rerun_is_a_no_op_and_other_options_are_refused(finished_run, tiny):
 @pytest.mark.slow
 def test_evaluation_against_ground_truth(finished_run, tiny):
     work, _ = finished_run
-    tables = pipeline.evaluate_against_gt(work, tiny / "gt")
+    tables = demo.evaluate_against_gt(work, tiny / "gt")
     result = json.loads((work / "evaluation.json").read_text())
     assert result["masks"]["mIoU"] > 0.99  # the run used the ground-truth masks
     registered = json.loads((work / "run_report.json").read_text())["registered_images"]
@@ -92,10 +93,10 @@ def test_dense_only_ablation_undistorts_masks_itself(tiny, tmp_path):
         sparse_masks=False,
     )
     work = pipeline.run(tiny / "images", tmp_path / "w", options)
-    assert (work / pipeline.DENSE_MASKS).is_dir()
+    assert (work / layout.DENSE_MASKS).is_dir()
     assert not (work / "sfm" / "dense" / "masks").exists()
     mvs = json.loads((work / "sfm" / "dense" / "mvs_report.json").read_text())
-    assert mvs["masks"].endswith(pipeline.DENSE_MASKS)
+    assert mvs["masks"].endswith(layout.DENSE_MASKS)
 
 
 def test_run_refuses_a_folder_that_is_not_a_colmask_run(tiny, tmp_path):

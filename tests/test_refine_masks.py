@@ -86,6 +86,7 @@ def test_run_refine_masks_end_to_end(tmp_path):
     """`colmask run --refine-masks` on a 12-frame crane whose masks also hide a block of
     ground: the refined masks free most of it, SfM runs again with them, and the dense
     stage reads them."""
+    from colmask.pipeline import layout, state
     from colmask.pipeline import runner as pipeline
     from colmask.synth import calibration, generate
 
@@ -101,38 +102,39 @@ def test_run_refine_masks_end_to_end(tmp_path):
             valid &= ~block
         cv2.imwrite(str(masks / path.name), np.where(valid, 255, 0).astype(np.uint8))
     model, params = calibration(scene / "gt")
-    options = pipeline.RunOptions(
+    options = state.RunOptions(
         segmenter="folder", segmenter_options={"masks_from": masks}, sfm_preset="calibrated",
         camera_model=model, camera_params=params, mvs_preset="fast", refine_masks=True)
     work = pipeline.run(scene / "images", tmp_path / "work", options)
-    report = json.loads((work / pipeline.RUN_REPORT).read_text())
+    report = json.loads((work / layout.RUN_REPORT).read_text())
     assert report["refine"]["changed"] and report["refine"]["mean_freed_ratio"] > 0.002
     freed = kept = 0
     for k in range(3, 9):
         name = f"frame_{k:04d}.jpg.png"
-        refined = cv2.imread(str(work / pipeline.MASKS_REFINED / name), 0) == 0
-        dense = cv2.imread(str(work / pipeline.SFM / "dense" / "masks" / name), 0) == 0
+        refined = cv2.imread(str(work / layout.MASKS_REFINED / name), 0) == 0
+        dense = cv2.imread(str(work / layout.SFM / "dense" / "masks" / name), 0) == 0
         freed += (block & ~refined).sum()
         kept += (block & refined).sum()
         assert (dense == refined).mean() > 0.99  # calibrated PINHOLE: undistortion is identity
     assert freed > kept
-    sfm = json.loads((work / pipeline.SFM / "sfm_report.json").read_text())
-    assert sfm["masks"].endswith(pipeline.MASKS_REFINED)
-    assert (work / pipeline.SFM_FIRST / "sparse" / "0").is_dir()
+    sfm = json.loads((work / layout.SFM / "sfm_report.json").read_text())
+    assert sfm["masks"].endswith(layout.MASKS_REFINED)
+    assert (work / layout.SFM_FIRST / "sparse" / "0").is_dir()
     # the same run again is complete; without --refine-masks the SfM stage is refused
     assert pipeline.run(scene / "images", work, options) == work
     with pytest.raises(ColmaskError, match="--refine-masks"):
-        pipeline.run(scene / "images", work, pipeline.RunOptions(**{
+        pipeline.run(scene / "images", work, state.RunOptions(**{
             **vars(options), "refine_masks": False}))
 
 
 def test_refine_masks_needs_masked_sfm(tmp_path):
     from colmask.pipeline import runner as pipeline
+    from colmask.pipeline import state
     from colmask.synth import generate
 
     scene = generate(tmp_path / "scene", preset="crane-small", seed=0, frames=4,
                      size=(128, 72))
     with pytest.raises(ColmaskError, match="--refine-masks needs the masks in SfM"):
         pipeline.run(scene / "images", tmp_path / "work",
-                     pipeline.RunOptions(refine_masks=True, sparse_masks=False))
+                     state.RunOptions(refine_masks=True, sparse_masks=False))
     assert not (tmp_path / "work").exists()

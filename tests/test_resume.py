@@ -24,7 +24,7 @@ import pytest
 from colmask.files import INCOMPLETE, LOCK_SUFFIX, lock_path
 from colmask.io.depth_maps import read_array
 from colmask.masks.generate import REPORT as MASKS_REPORT
-from colmask.pipeline import runner as pipeline
+from colmask.pipeline import layout, state
 
 pytestmark = pytest.mark.slow
 
@@ -35,10 +35,10 @@ SEED = int(os.environ.get("COLMASK_RESUME_SEED") or random.SystemRandom().randra
 #: the output each stage of `colmask run` locks while it works (pipeline._run_locked): its
 #: lock file exists exactly while the stage runs, so its appearance is the stage's start
 STAGE_OUTPUT = {
-    "masks": lambda work: work / pipeline.MASKS,
-    "sfm": lambda work: work / pipeline.SFM,
-    "depth": lambda work: work / pipeline.SFM / "dense",
-    "fusion": lambda work: work / pipeline.CLOUD,
+    "masks": lambda work: work / layout.MASKS,
+    "sfm": lambda work: work / layout.SFM,
+    "depth": lambda work: work / layout.SFM / "dense",
+    "fusion": lambda work: work / layout.CLOUD,
 }
 #: run_report.json's name of each stage's time
 REPORTED = {"masks": "frontend", "sfm": "sfm", "depth": "depth", "fusion": "fusion"}
@@ -73,14 +73,14 @@ def _json(path: Path) -> dict:
 
 
 def _stages(work: Path) -> dict:
-    path = work / pipeline.RUN_STATE
+    path = work / layout.RUN_STATE
     return _json(path)["stages"] if path.is_file() else {}
 
 
 def _landed(work: Path) -> str:
     """The stage a killed run was in: the first one not recorded as finished."""
     stages = _stages(work)
-    return next((s for s in pipeline.STAGES if not stages.get(s, {}).get("finished")),
+    return next((s for s in state.STAGES if not stages.get(s, {}).get("finished")),
                 "the run report")
 
 
@@ -113,7 +113,7 @@ def _resume_and_compare(command: list[str], work: Path, reference: Path) -> None
             or PARTIAL.match(p.name)]
     assert left == []
     assert all(s["finished"] for s in _stages(work).values())
-    assert set(_stages(work)) == set(pipeline.STAGES)
+    assert set(_stages(work)) == set(state.STAGES)
 
     # the masks are deterministic (the folder segmenter and OpenCV's morphology, no random
     # state): byte for byte those of the uninterrupted run
@@ -123,7 +123,7 @@ def _resume_and_compare(command: list[str], work: Path, reference: Path) -> None
         assert (work / "masks" / name).read_bytes() == (reference / "masks" / name).read_bytes(), \
             name
     # SfM (threaded COLMAP) and everything after it are not: equal within a tolerance
-    ours, theirs = _json(work / pipeline.RUN_REPORT), _json(reference / pipeline.RUN_REPORT)
+    ours, theirs = _json(work / layout.RUN_REPORT), _json(reference / layout.RUN_REPORT)
     assert ours["options"] == theirs["options"]
     assert ours["registered_images"] == theirs["registered_images"]
     assert ours["points"] == pytest.approx(theirs["points"], rel=0.3)
@@ -136,17 +136,17 @@ def _resume_and_compare(command: list[str], work: Path, reference: Path) -> None
         assert np.mean(a > 0) == pytest.approx(np.mean(b > 0), abs=0.1), path.name
     mvs = _json(work / "sfm" / "dense" / "mvs_report.json")
     assert mvs["preset"] == "fast" and mvs["images"] == theirs["registered_images"]
-    fused = _json(work / pipeline.FUSE_REPORT)
-    assert fused["images"] == theirs["registered_images"] and (work / pipeline.CLOUD).is_file()
+    fused = _json(work / layout.FUSE_REPORT)
+    assert fused["images"] == theirs["registered_images"] and (work / layout.CLOUD).is_file()
 
 
-@pytest.mark.parametrize("stage", pipeline.STAGES)
+@pytest.mark.parametrize("stage", state.STAGES)
 def test_a_run_killed_at_a_random_point_of_a_stage_resumes_to_an_uninterrupted_runs_result(
         command, reference, tmp_path, stage):
     # the kill point: a delay drawn in [0, 80 % of the stage's time in the reference run]
     # after the stage starts (its lock appears), so it falls inside the stage unless this run
     # is much faster than the reference (a shared machine's load varies)
-    window = 0.8 * _json(reference / pipeline.RUN_REPORT)["seconds"][REPORTED[stage]]
+    window = 0.8 * _json(reference / layout.RUN_REPORT)["seconds"][REPORTED[stage]]
     delay = random.Random(f"{SEED}-{stage}").uniform(0, window)
     work = tmp_path / "work"
     process = subprocess.Popen([*command, "-o", str(work)], env=_env(),
@@ -154,13 +154,13 @@ def test_a_run_killed_at_a_random_point_of_a_stage_resumes_to_an_uninterrupted_r
     landed = _kill_in(process, work, stage, delay)
     print(f"COLMASK_RESUME_SEED={SEED}: SIGKILL {delay:.3f} s into the {stage} stage "
           f"(window {window:.3f} s) landed in "
-          + (f"the {landed} stage" if landed in pipeline.STAGES else landed or
+          + (f"the {landed} stage" if landed in state.STAGES else landed or
              "nothing: the run had finished; checking its outputs all the same"))
-    if landed in pipeline.STAGES:
+    if landed in state.STAGES:
         assert (work / INCOMPLETE).exists()
         assert not _stages(work)[landed]["finished"]
-        if pipeline.STAGES.index(landed) < pipeline.STAGES.index("fusion"):
-            assert not (work / pipeline.CLOUD).exists()
+        if state.STAGES.index(landed) < state.STAGES.index("fusion"):
+            assert not (work / layout.CLOUD).exists()
     _resume_and_compare(command, work, reference)
 
 
@@ -191,9 +191,9 @@ def test_a_run_killed_between_a_stages_end_and_its_record_resumes(
                              str(work)], env=_env(), capture_output=True, text=True)
     assert killed.returncode == -signal.SIGKILL, killed.stderr
     assert not _stages(work)[stage]["finished"]
-    assert pipeline.finished(STAGE_OUTPUT[stage](work),
-                             {"masks": MASKS_REPORT, "sfm": pipeline.SFM_REPORT}[stage])
-    sfm_report = work / pipeline.SFM / pipeline.SFM_REPORT
+    assert layout.finished(STAGE_OUTPUT[stage](work),
+                             {"masks": MASKS_REPORT, "sfm": layout.SFM_REPORT}[stage])
+    sfm_report = work / layout.SFM / layout.SFM_REPORT
     before = sfm_report.read_bytes() if stage == "sfm" else None
     _resume_and_compare(command, work, reference)
     if stage == "sfm":  # the finished SfM was kept, not redone

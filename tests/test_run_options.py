@@ -16,7 +16,8 @@ from colmask.errors import ColmaskError
 from colmask.hookspecs import hookimpl
 from colmask.images import list_images
 from colmask.interfaces import Segmentation, Segmenter
-from colmask.pipeline.runner import RunOptions, check_options
+from colmask.pipeline.runner import check_options
+from colmask.pipeline.state import RunOptions
 
 
 @pytest.fixture

@@ -16,8 +16,9 @@ import pytest
 
 from colmask.files import INCOMPLETE
 from colmask.masks.generate import generate as masks
+from colmask.pipeline import layout
 from colmask.pipeline import runner as pipeline
-from colmask.pipeline.runner import RunOptions
+from colmask.pipeline.state import RunOptions
 
 
 @pytest.fixture(scope="module")
@@ -46,18 +47,18 @@ def test_depth_stage_on_a_local_cluster_matches_the_local_default(scene, tmp_pat
     dask = tmp_path / "dask"
     shutil.copytree(local, dask)
     shutil.rmtree(dask / "sfm" / "dense" / "stereo")
-    (dask / "sfm" / "dense" / pipeline.MVS_REPORT).unlink()
-    for name in (pipeline.CLOUD, "cloud.ref.npz", pipeline.FUSE_REPORT, pipeline.RUN_REPORT):
+    (dask / "sfm" / "dense" / layout.MVS_REPORT).unlink()
+    for name in (layout.CLOUD, "cloud.ref.npz", layout.FUSE_REPORT, layout.RUN_REPORT):
         (dask / name).unlink(missing_ok=True)
-    state = json.loads((dask / pipeline.RUN_STATE).read_text())
+    state = json.loads((dask / layout.RUN_STATE).read_text())
     for stage in ("depth", "fusion"):
         state["stages"].pop(stage)
-    (dask / pipeline.RUN_STATE).write_text(json.dumps(state))
+    (dask / layout.RUN_STATE).write_text(json.dumps(state))
     (dask / INCOMPLETE).touch()
     pipeline.run(scene / "images", dask, RunOptions(**{**vars(options), "scheduler": "local:2"}))
     stereo = "sfm/dense/stereo/*_maps/*.bin"
     assert _files(local, stereo) and _files(local, stereo) == _files(dask, stereo)
-    reports = [json.loads((w / pipeline.RUN_REPORT).read_text()) for w in (local, dask)]
+    reports = [json.loads((w / layout.RUN_REPORT).read_text()) for w in (local, dask)]
     assert reports[0]["points"] == reports[1]["points"] > 0
     # the scheduler changes where tasks run, not what they write: the same run is complete
     assert pipeline.run(scene / "images", dask, options) == dask

@@ -13,8 +13,9 @@ import pytest
 
 from colmask.errors import ColmaskError
 from colmask.files import INCOMPLETE
+from colmask.pipeline import layout
 from colmask.pipeline import runner as pipeline
-from colmask.pipeline.runner import RunOptions
+from colmask.pipeline.state import RunOptions
 
 FINISHED = {"options": {}, "finished": True}
 
@@ -45,7 +46,7 @@ def _interrupted(tmp_path: Path, state: dict) -> Path:
     work = tmp_path / "work"
     work.mkdir()
     (work / INCOMPLETE).touch()
-    (work / pipeline.RUN_STATE).write_text(json.dumps(state))
+    (work / layout.RUN_STATE).write_text(json.dumps(state))
     return work
 
 
@@ -57,7 +58,7 @@ def test_run_refuses_a_state_record_of_another_shape(images, tmp_path, case):
         pipeline.run(images, work, RunOptions(segmenter="none"))
     message = str(exc.value)
     assert "\n" not in message, message
-    assert str(work / pipeline.RUN_STATE) in message, message
+    assert str(work / layout.RUN_STATE) in message, message
     assert field in message and "--overwrite" in message, message
     assert not (work / "masks").exists()  # refused before any stage ran
 
@@ -71,5 +72,5 @@ def test_overwrite_starts_again_and_its_own_record_resumes(images, tmp_path):
         # flat frames: SfM finds nothing, after the masks stage has finished and recorded
         with pytest.raises(ColmaskError, match="SfM registered no images"):
             pipeline.run(images, work, RunOptions(segmenter="none"), overwrite=overwrite)
-        stages = json.loads((work / pipeline.RUN_STATE).read_text())["stages"]
+        stages = json.loads((work / layout.RUN_STATE).read_text())["stages"]
         assert stages["masks"]["finished"] and not stages["sfm"]["finished"], stages

@@ -94,7 +94,7 @@ def add_parser(subparsers) -> None:
 
 def base_options(args: argparse.Namespace):
     """The RunOptions every compared method shares; ``device`` is the MVS stage's."""
-    from colmask.pipeline.runner import RunOptions
+    from colmask.pipeline.state import RunOptions
 
     return RunOptions(
         mask_preset=args.mask_preset, sfm_preset=args.sfm_preset, mvs_preset=args.mvs_preset,

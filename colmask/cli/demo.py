@@ -24,7 +24,7 @@ def add_parser(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from colmask.pipeline.runner import demo
+    from colmask.pipeline.demo import demo
 
     print(demo(args.out, preset=args.preset, mvs_preset=args.mvs_preset,
                overwrite=args.overwrite))

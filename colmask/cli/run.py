@@ -58,7 +58,7 @@ def add_parser(subparsers) -> None:
 
 
 def run_options(args: argparse.Namespace, **overrides):
-    from colmask.pipeline.runner import RunOptions
+    from colmask.pipeline.state import RunOptions
 
     settings = dict(
         segmenter=args.segmenter, segmenter_options=segmenter_options(args),

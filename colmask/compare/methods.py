@@ -32,7 +32,9 @@ from colmask.errors import ColmaskError
 from colmask.files import INCOMPLETE, finish_output, prepare_output, write_json
 from colmask.io.binary import read_json
 from colmask.pipeline import runner as pipeline
-from colmask.pipeline.runner import RUN_REPORT, RunOptions
+from colmask.pipeline import state
+from colmask.pipeline.layout import RUN_REPORT
+from colmask.pipeline.state import RunOptions
 
 COMPARE_JSON = "compare.json"
 METHODS = "methods"
@@ -147,10 +149,10 @@ def _as_json(options: RunOptions) -> dict[str, Any]:
 
 def _without_speed_options(options: dict[str, Any]) -> dict[str, Any]:
     """``options`` less those that change only how fast a method runs (the MVS and the
-    segmenter's device, pipeline.SPEED_ONLY): a rerun on another device reuses a method."""
-    out = {k: v for k, v in options.items() if k not in pipeline.SPEED_ONLY}
+    segmenter's device, state.SPEED_ONLY): a rerun on another device reuses a method."""
+    out = {k: v for k, v in options.items() if k not in state.SPEED_ONLY}
     if isinstance(out.get("segmenter_options"), dict):
-        seg = {k: v for k, v in out["segmenter_options"].items() if k not in pipeline.SPEED_ONLY}
+        seg = {k: v for k, v in out["segmenter_options"].items() if k not in state.SPEED_ONLY}
         out["segmenter_options"] = seg or None
     return out
 

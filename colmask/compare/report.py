@@ -19,7 +19,7 @@ from colmask.compare import figures as cf
 from colmask.compare import tables as ct
 from colmask.files import write_text
 from colmask.images import list_images
-from colmask.pipeline.runner import CLOUD, MASKS, SFM, SFM_REPORT
+from colmask.pipeline.layout import CLOUD, MASKS, SFM, SFM_REPORT
 from colmask.reports import figures, markdown
 
 FIGURES = "figures"

@@ -26,7 +26,7 @@ import numpy as np
 from colmask.io import binary as binary_io
 from colmask.masks.generate import PROMPTS
 from colmask.masks.generate import REPORT as MASKS_REPORT
-from colmask.pipeline.runner import MASKS, RUN_REPORT, SFM, SFM_REPORT
+from colmask.pipeline.layout import MASKS, RUN_REPORT, SFM, SFM_REPORT
 from colmask.reports import markdown
 
 #: (key, header) per table; ``method`` is always first

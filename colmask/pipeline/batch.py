@@ -33,6 +33,7 @@ from typing import Any
 from colmask import executors
 from colmask.errors import ColmaskError
 from colmask.files import output_lock, write_json, write_text
+from colmask.pipeline import layout, state
 from colmask.pipeline import runner as pipeline
 from colmask.progress import progress
 from colmask.reports import markdown
@@ -50,14 +51,14 @@ class Sequence:
 
     name: str
     images: Path
-    options: pipeline.RunOptions = field(default_factory=pipeline.RunOptions)
+    options: state.RunOptions = field(default_factory=state.RunOptions)
 
 
 def _options(values: Any, where: str, base: Path) -> dict[str, Any]:
     """RunOptions fields from a manifest object; unknown names raise, listing the valid."""
     if not isinstance(values, dict):
         raise ColmaskError(f"{where} must be an object of RunOptions fields")
-    valid = [f.name for f in dataclasses.fields(pipeline.RunOptions)]
+    valid = [f.name for f in dataclasses.fields(state.RunOptions)]
     unknown = sorted(set(values) - set(valid))
     if unknown:
         raise ColmaskError(f"{where}: unknown option(s) {', '.join(unknown)}; valid: "
@@ -120,23 +121,23 @@ def read_manifest(manifest: str | Path, out: str | Path | None = None) -> list[S
         names.add(name)
         own = _options(entry.get("options", {}), f"{where}.options", base)
         sequences.append(Sequence(name=name, images=images,
-                                  options=pipeline.RunOptions(**{**defaults, **own})))
+                                  options=state.RunOptions(**{**defaults, **own})))
     if not sequences:
         raise ColmaskError(f"manifest {manifest} lists no sequences")
     return sequences
 
 
-def _same_run(work: Path, options: pipeline.RunOptions) -> bool:
+def _same_run(work: Path, options: state.RunOptions) -> bool:
     """``work`` holds a finished run with ``options`` (its MVS device aside)."""
-    if not pipeline.finished(work, pipeline.RUN_REPORT):
+    if not layout.finished(work, layout.RUN_REPORT):
         return False
     try:
-        recorded = json.loads((work / pipeline.RUN_REPORT).read_text()).get("options", {})
+        recorded = json.loads((work / layout.RUN_REPORT).read_text()).get("options", {})
     except (OSError, ValueError, AttributeError):
         return False  # pipeline.run names what is wrong with it
     as_json = json.loads(json.dumps(vars(options), default=str))
     recorded = {**as_json, **recorded}  # a run from before an option existed ran its default
-    speed_only = set(pipeline.SPEED_ONLY)
+    speed_only = set(state.SPEED_ONLY)
     return ({k: v for k, v in recorded.items() if k not in speed_only}
             == {k: v for k, v in as_json.items() if k not in speed_only})
 
@@ -145,8 +146,8 @@ def _row(sequence: Sequence, work: Path, status: str, reason: str | None = None,
          wall_s: float | None = None, worker: str | None = None) -> dict[str, Any]:
     """A report row: the numbers of ``work``'s run_report.json where it has one."""
     report = {}
-    if status != "failed" and (work / pipeline.RUN_REPORT).is_file():
-        report = json.loads((work / pipeline.RUN_REPORT).read_text())
+    if status != "failed" and (work / layout.RUN_REPORT).is_file():
+        report = json.loads((work / layout.RUN_REPORT).read_text())
     seconds = report.get("seconds", {})
     return {
         "name": sequence.name, "status": status, "images": report.get("images"),

@@ -26,11 +26,8 @@ the masks off per stage: the paper's Table 5 ablation.
 
 from __future__ import annotations
 
-import json
 import shutil
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 from colmask.errors import ColmaskError
 from colmask.files import (
@@ -45,151 +42,32 @@ from colmask.files import (
 from colmask.images import list_images
 from colmask.io.binary import read_json
 from colmask.masks import generate as mask_stage
+from colmask.pipeline.layout import (
+    CLOUD,
+    DENSE_MASKS,
+    FUSE_REPORT,
+    MASKS,
+    MASKS_REFINED,
+    MVS_REPORT,
+    RUN_REPORT,
+    RUN_STATE,
+    SFM,
+    SFM_FIRST,
+    SFM_REPORT,
+    finished,
+)
+from colmask.pipeline.state import (
+    COSTLY,
+    SPEED_ONLY,
+    STAGES,
+    RunOptions,
+    as_json,
+    describe_changes,
+    read_record,
+    read_state,
+    stage_options,
+)
 from colmask.reports.timing import StageTimer, gpu_peak_mib, peak_rss_mib
-
-MASKS, SFM, DENSE_MASKS, CLOUD = "masks", "sfm", "dense_masks", "cloud.ply"
-SFM_FIRST, MASKS_REFINED = "sfm_first", "masks_refined"
-RUN_REPORT = "run_report.json"
-RUN_STATE = ".run_state.json"
-#: the stages' own reports (CONTRACTS)
-SFM_REPORT, MVS_REPORT, FUSE_REPORT = "sfm_report.json", "mvs_report.json", "fuse_report.json"
-
-
-@dataclass(frozen=True, kw_only=True)
-class RunOptions:
-    """What ``colmask run`` does; every method in ``colmask compare`` shares one of these."""
-
-    segmenter: str = "geometry"  # mask generator (`colmask plugins`)
-    segmenter_options: dict[str, Any] | None = None  # e.g. {"masks_from": ...} for `folder`
-    mask_preset: str = "paper"  # prompt / segmentation preset
-    sfm_preset: str = "paper"  # COLMAP settings, Table A1
-    mvs_preset: str = "paper"  # PatchMatch settings, Table A1 (`fast` for quick runs)
-    backend: str = "patchmatch"  # MVS backend
-    device: str = "cpu"  # cpu, cuda or cuda:N, for the MVS backend (--mvs-device)
-    sparse_masks: bool = True  # feature + correspondence filtering in SfM (section 3.3)
-    dense_masks: bool = True  # masked cost, anchors and fusion in MVS (section 3.4)
-    mask_margin: float | None = None  # dense-stage occluder growth (None: 3, docs/dense.md)
-    camera_model: str | None = None  # e.g. PINHOLE; None = the preset's
-    camera_params: str | None = None  # "fx,fy,cx,cy"; None = estimated
-    # APD's dynamic-consistency test in fusion: None = thresholds chosen from the maps, True =
-    # Table A1's always, False = none (docs/dense.md)
-    fuse_dynamic: bool | None = None
-    fuse_average: bool = False  # fused points: mean of their supporting pixels (ACMM)
-    refine_masks: bool = False  # pose-aware second mask pass from the first SfM (docs/masks.md)
-    #: where the depth stage's tasks run: None = $COLMASK_SCHEDULER, else local job processes;
-    #: "local:N" or a Dask scheduler's address (docs/scale-out.md)
-    scheduler: str | None = None
-
-
-def finished(folder: Path, report: str) -> bool:
-    """A stage's output is complete: its report exists and no incomplete marker remains."""
-    return (folder / report).is_file() and not is_incomplete(folder)
-
-
-#: the stages in order, and the RunOptions fields each reads itself
-STAGES = ("masks", "sfm", "depth", "fusion")
-STAGE_OPTIONS = {
-    "masks": ("segmenter", "segmenter_options", "mask_preset"),
-    "sfm": ("sfm_preset", "camera_model", "camera_params", "sparse_masks"),
-    "depth": ("backend", "mvs_preset", "dense_masks", "mask_margin"),
-    "fusion": ("fuse_dynamic", "fuse_average"),
-}
-#: stages whose outputs take hours on a real sequence: other options are refused, not redone
-COSTLY = ("sfm", "depth")
-#: how the command line sets each recorded option, for the messages
-FLAGS = {
-    "images": "IMAGES", "segmenter": "--segmenter",
-    "segmenter_options": "--masks-from/--device/--checkpoint/--option",
-    "mask_preset": "--preset", "sfm_preset": "--sfm-preset", "camera_model": "--camera-model",
-    "camera_params": "--camera-params", "sparse_masks": "--no-sparse-masks",
-    "backend": "--backend", "mvs_preset": "--mvs-preset", "dense_masks": "--no-dense-masks",
-    "mask_margin": "--mask-margin", "fuse_dynamic": "--dynamic/--no-dynamic",
-    "fuse_average": "--average", "device": "--mvs-device", "refine_masks": "--refine-masks",
-    "scheduler": "--scheduler",
-}
-#: options that change how fast a stage runs, not what it writes (within float rounding):
-#: the MVS device, and the segmenter's (``segmenter_options["device"]``)
-SPEED_ONLY = ("device", "scheduler")
-
-
-def _read_json(path: Path) -> dict:
-    """A report or record of an earlier run; a corrupt one is one ColmaskError naming it."""
-    return read_json(path, "run record") if path.is_file() else {}
-
-
-def _read_state(path: Path) -> dict:
-    """``WORK/.run_state.json`` as :func:`_run_locked` writes it, ``{"stages": {STAGE:
-    {"options": {...}, "finished": bool}}}``; a record that is no JSON or of another shape
-    (hand-edited, another version's) is one ColmaskError naming it, not a KeyError later."""
-    if not path.is_file():
-        return {"stages": {}}
-    again = "rerun with --overwrite to start again"
-    try:
-        state = read_json(path, "run state record")
-    except ColmaskError as exc:
-        raise ColmaskError(f"{exc}; {again}") from exc
-
-    def wrong(where: str, value: Any, expected: str) -> ColmaskError:
-        held = "missing or null" if value is None else type(value).__name__
-        return ColmaskError(
-            f"corrupt run state record {path}: {where} is {held}, expected {expected}; {again}"
-        )
-
-    stages = state.get("stages")
-    if not isinstance(stages, dict):
-        raise wrong("stages", stages, "an object of stages")
-    for stage, record in stages.items():
-        if stage not in STAGES:
-            raise ColmaskError(f"corrupt run state record {path}: unknown stage {stage!r} "
-                               f"(valid: {', '.join(STAGES)}); {again}")
-        if not isinstance(record, dict):
-            raise wrong(f"stages.{stage}", record, "an object")
-        if not isinstance(record.get("options"), dict):
-            raise wrong(f"stages.{stage}.options", record.get("options"), "an object")
-        if not isinstance(record.get("finished"), bool):
-            raise wrong(f"stages.{stage}.finished", record.get("finished"), "true or false")
-    return state
-
-
-def _as_json(obj: Any) -> Any:
-    """``obj`` as it reads back from a report (paths become strings, tuples lists)."""
-    return json.loads(json.dumps(obj, default=str))
-
-
-def stage_options(options: RunOptions, images: Path, stage: str) -> dict[str, Any]:
-    """What ``stage``'s outputs depend on: its own options, those of the stages it reads
-    (masks only where that stage uses them) and the image folder; JSON values."""
-    own = {name: getattr(options, name) for name in STAGE_OPTIONS[stage]}
-    if "segmenter_options" in own:  # a None value is no option at all (make_segmenter)
-        own["segmenter_options"] = {  # a folder given relative to the cwd is the same folder
-            k: str(Path(v).resolve()) if isinstance(v, Path) else v
-            for k, v in (options.segmenter_options or {}).items()
-            if v is not None and k not in SPEED_ONLY
-        }
-    if stage in ("masks", "sfm"):
-        own["images"] = str(images.resolve())
-    if stage == "sfm" and options.refine_masks:  # recorded only when on: older records hold
-        own["refine_masks"] = True  # no such key and stay valid
-    upstream = {
-        "masks": [],
-        "sfm": ["masks"] if options.sparse_masks else [],
-        "depth": ["sfm"] + (["masks"] if options.dense_masks else []),
-        "fusion": ["depth"],
-    }[stage]
-    for before in upstream:
-        own.update(stage_options(options, images, before))
-    return _as_json(dict(sorted(own.items())))
-
-
-def _changes(recorded: dict[str, Any], wanted: dict[str, Any]) -> str:
-    """``--flag old -> new`` for each option that differs, for a one-line message."""
-    order = list(FLAGS)
-    keys = sorted(set(recorded) | set(wanted),
-                  key=lambda k: order.index(k) if k in order else len(order))
-    return ", ".join(
-        f"{FLAGS.get(k, k)} {recorded.get(k)!r} -> {wanted.get(k)!r}"
-        for k in keys if recorded.get(k) != wanted.get(k)
-    )
 
 
 def _folder_gib(path: Path) -> float:
@@ -245,8 +123,8 @@ def _plan(work: Path, images: Path, options: RunOptions, state: dict) -> list[st
             held = "a finished" if record["finished"] else "an interrupted"
             raise ColmaskError(
                 f"{work} holds {held} {stage} stage made with other options "
-                f"({_changes(record['options'], wanted)}); redoing it would discard hours of "
-                "work: rerun with the recorded options to resume, or pass --overwrite"
+                f"({describe_changes(record['options'], wanted)}); redoing it would discard "
+                "hours of work: rerun with the recorded options to resume, or pass --overwrite"
             )
         stale.append(stage)
     return stale
@@ -276,11 +154,11 @@ def _run_locked(images: Path, work: Path, options: RunOptions, overwrite: bool) 
     from colmask.sparse import reconstruct as sparse
     from colmask.sparse.undistort import undistort_masks
 
-    previous = _read_json(work / RUN_REPORT)
+    previous = read_record(work / RUN_REPORT)
     if previous and not overwrite and not is_incomplete(work):
         # a run written before an option existed ran with its default
-        recorded = {**_as_json(vars(RunOptions())), **previous.get("options", {})}
-        wanted = _as_json(vars(options))
+        recorded = {**as_json(vars(RunOptions())), **previous.get("options", {})}
+        wanted = as_json(vars(options))
         for name in SPEED_ONLY:
             for held in (recorded, wanted, recorded.get("segmenter_options") or {},
                          wanted.get("segmenter_options") or {}):
@@ -288,8 +166,8 @@ def _run_locked(images: Path, work: Path, options: RunOptions, overwrite: bool) 
         if recorded == wanted:
             return work  # the same run, already complete: nothing to redo
         raise ColmaskError(
-            f"{work} holds a finished run with other options ({_changes(recorded, wanted)}); "
-            "pass --overwrite"
+            f"{work} holds a finished run with other options "
+            f"({describe_changes(recorded, wanted)}); pass --overwrite"
         )
     interrupted = is_incomplete(work)
     work = prepare_output(work, overwrite=overwrite, inputs=[images])
@@ -300,7 +178,7 @@ def _run_locked(images: Path, work: Path, options: RunOptions, overwrite: bool) 
             elif child.name != INCOMPLETE:
                 child.unlink()
     remove_partial_files(work, recursive=False)  # what a killed run was writing here
-    state = _read_state(work / RUN_STATE)
+    state = read_state(work / RUN_STATE)
     stale = _plan(work, images, options, state)
     timer = StageTimer()
     masks_dir, sfm_dir = work / MASKS, work / SFM
@@ -433,10 +311,10 @@ def write_run_report(work: Path, images: Path, options: RunOptions, timer: Stage
     A resumed stage took no time in this process; its own report's total is used.
     """
     stage_reports = {
-        "frontend": _read_json(work / MASKS / mask_stage.REPORT),
-        "sfm": _read_json(work / SFM / SFM_REPORT),
-        "depth": _read_json(work / SFM / "dense" / MVS_REPORT),
-        "fusion": _read_json(work / FUSE_REPORT),
+        "frontend": read_record(work / MASKS / mask_stage.REPORT),
+        "sfm": read_record(work / SFM / SFM_REPORT),
+        "depth": read_record(work / SFM / "dense" / MVS_REPORT),
+        "fusion": read_record(work / FUSE_REPORT),
     }
     seconds = {}
     for stage, report in stage_reports.items():
@@ -460,9 +338,9 @@ def write_run_report(work: Path, images: Path, options: RunOptions, timer: Stage
         "output_gib": round(_folder_gib(work / SFM) + _folder_gib(work / CLOUD), 4),
         "options": vars(options),
     }
-    refined = _read_json(work / MASKS_REFINED / "refine_report.json")
+    refined = read_record(work / MASKS_REFINED / "refine_report.json")
     if refined:  # what the pose-aware pass did (docs/masks.md)
-        first = _read_json(work / SFM_FIRST / SFM_REPORT)
+        first = read_record(work / SFM_FIRST / SFM_REPORT)
         report["refine"] = {
             "changed": refined.get("changed"),
             "mean_freed_ratio": refined.get("mean_freed_ratio"),
@@ -472,54 +350,3 @@ def write_run_report(work: Path, images: Path, options: RunOptions, timer: Stage
     return write_json(work / RUN_REPORT, report)
 
 
-def demo(
-    out: str | Path = "colmask-demo",
-    *,
-    preset: str = "crane-easy",
-    mvs_preset: str = "fast",
-    overwrite: bool = False,
-) -> Path:
-    """Synthesise ``preset`` into ``out/scene``, run everything into ``out/work``, and
-    evaluate against the ground truth; returns the report's path."""
-    from colmask import synth
-    from colmask.reports import run_report
-
-    out = Path(out)
-    scene, work = out / "scene", out / "work"
-    if overwrite:
-        shutil.rmtree(out, ignore_errors=True)
-    if not finished(scene / "gt", "meta.json") or is_incomplete(scene):
-        synth.generate(scene, preset=preset, seed=0)
-    # the synthetic camera is calibrated: use its intrinsics, as a calibrated rig would
-    model, params = synth.calibration(scene / "gt")
-    options = RunOptions(mvs_preset=mvs_preset, sfm_preset="calibrated", camera_model=model,
-                         camera_params=params)
-    run(scene / "images", work, options)
-    return run_report.write(work, scene / "images", evaluate_against_gt(work, scene / "gt"))
-
-
-def evaluate_against_gt(work: Path, gt: Path) -> dict[str, str]:
-    """Markdown tables of mask, sparse and dense quality against a synthetic sequence's GT.
-
-    The fused cloud is moved into the GT frame by the Sim(3) that aligns the camera
-    centres (``WORK/cloud_gt_frame.ply``), then compared with ``gt/scene.ply``.
-    """
-    from colmask.compare import tables as ct
-
-    rows = {"masks": ct.mask_row(work, gt), "sparse": ct.sparse_row(work, gt)}
-    sim = ct.camera_alignment(work / SFM / "sparse" / "0", gt / "sparse")
-    if sim is not None:
-        aligned = ct.transform_cloud(work / CLOUD, work / "cloud_gt_frame.ply", sim)
-        rows["dense"] = ct.dense_row(aligned, gt, None)
-    write_json(work / "evaluation.json", rows)
-    titles = {
-        "masks": "Mask quality vs ground truth (paper Table 2 columns, border excluded)",
-        "sparse": "Sparse reconstruction vs ground truth (paper Table 3 columns)",
-        "dense": "Dense cloud vs ground truth (accuracy, completeness, F1 per tolerance in m)",
-    }
-    out = {}
-    for kind, row in rows.items():
-        if row is not None:
-            columns = ct.COLUMNS.get(kind) or ct.dense_columns([row])
-            out[titles[kind]] = ct.to_markdown([{"method": "this run", **row}], columns)
-    return out

@@ -11,7 +11,7 @@ from colmask.files import write_text
 from colmask.images import list_images
 from colmask.io.binary import read_json
 from colmask.io.mask_files import colmap_mask_name, read_mask
-from colmask.pipeline import runner as pipeline
+from colmask.pipeline import layout
 from colmask.reports import figures
 from colmask.reports.markdown import image, table, to_html
 
@@ -54,10 +54,10 @@ def cloud_figure(cloud_ply: Path, model_dir: Path, out: Path) -> Path | None:
 
 def write(work: Path, images: Path, evaluation: dict[str, Any] | None = None) -> Path:
     """Write ``work/report.md`` and ``work/report.html``; returns the Markdown path."""
-    run = _json(work / pipeline.RUN_REPORT)
-    masks = _json(work / pipeline.MASKS / "masks_report.json")
-    sfm = _json(work / pipeline.SFM / pipeline.SFM_REPORT)
-    fuse = _json(work / pipeline.FUSE_REPORT)
+    run = _json(work / layout.RUN_REPORT)
+    masks = _json(work / layout.MASKS / "masks_report.json")
+    sfm = _json(work / layout.SFM / layout.SFM_REPORT)
+    fuse = _json(work / layout.FUSE_REPORT)
     fig_dir = work / FIGURES
     lines = [
         "# colmask run",
@@ -89,10 +89,10 @@ def write(work: Path, images: Path, evaluation: dict[str, Any] | None = None) ->
         f"{masks.get('prompts_per_image', 0):.1f} prompts per image, screening "
         f"{masks.get('screening', {})}."
     )
-    overlay = overlay_figure(images, work / pipeline.MASKS, fig_dir / "masks.png")
+    overlay = overlay_figure(images, work / layout.MASKS, fig_dir / "masks.png")
     lines += ["", image(overlay.relative_to(work), "frames with their masks (red = invalid)")]
     lines += ["", "## Dense cloud", "", f"{fuse.get('points', 0)} fused points."]
-    cloud = cloud_figure(work / pipeline.CLOUD, work / pipeline.SFM / "sparse" / "0",
+    cloud = cloud_figure(work / layout.CLOUD, work / layout.SFM / "sparse" / "0",
                          fig_dir / "cloud.png")
     if cloud is not None:
         lines += ["", image(cloud.relative_to(work), "fused cloud, overview")]
