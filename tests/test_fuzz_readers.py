@@ -41,7 +41,7 @@ from colmask.io.depth_maps import read_array, write_array
 from colmask.io.mask_files import read_mask, write_mask
 from colmask.io.ply import read_points, write_ply
 from colmask.sparse.database import filter_matches, remove_masked_keypoints
-from colmask.sparse.reconstruct import read_model
+from colmask.io.colmap_model import read_model
 from colmask.sparse.two_view_graph import diagnose
 
 FUZZ = settings(

@@ -163,7 +163,7 @@ def grid_row(work: Path, gt: Path | None) -> dict[str, Any] | None:
 
 def camera_centres(model_dir: Path) -> dict[str, np.ndarray]:
     """Image name -> camera centre [3] of every posed image of a COLMAP model."""
-    from colmask.sparse.reconstruct import read_model
+    from colmask.io.colmap_model import read_model
 
     model = read_model(model_dir)
     return {im.name: np.asarray(im.projection_center()).ravel()
@@ -177,7 +177,7 @@ def camera_alignment(model_dir: Path, ref_model_dir: Path) -> np.ndarray | None:
     scene extent); None with fewer than 3 images in common.
     """
     from colmask.evaluate.sparse import RANSAC_THRESHOLD_REL, align, scene_extent
-    from colmask.sparse.reconstruct import read_model
+    from colmask.io.colmap_model import read_model
 
     src_c, ref_c = camera_centres(model_dir), camera_centres(ref_model_dir)
     common = [n for n in ref_c if n in src_c]

@@ -120,9 +120,7 @@ def list_colmap_maps(stereo: Path) -> list[tuple[str, str]]:
 
 def image_sizes(workspace: Path) -> dict[str, tuple[int, int]]:
     """{image name: (width, height) px} from the workspace's sparse model (undistorted)."""
-    from colmask.sparse.reconstruct import (
-        read_model,  # sparse imports the stages that import this module
-    )
+    from colmask.io.colmap_model import read_model
 
     sparse = workspace / "sparse"
     if not (sparse / "cameras.bin").is_file() and not (sparse / "cameras.txt").is_file():

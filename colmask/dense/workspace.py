@@ -122,9 +122,7 @@ def find_model(root: Path) -> Path:
 
 def read_workspace(root: str | Path) -> Workspace:
     """Read ``root/sparse`` and check ``root/images``; raises naming what is missing."""
-    from colmask.sparse.reconstruct import (
-        read_model,  # sparse imports the dense stage's undistortion
-    )
+    from colmask.io.colmap_model import read_model
 
     root = Path(root)
     if not root.is_dir():

@@ -36,7 +36,7 @@ def _load(path: Path, what: str) -> pycolmap.Reconstruction:
     path = Path(path)
     if not (path / "cameras.bin").is_file() and not (path / "cameras.txt").is_file():
         raise ColmaskError(f"{what} model not found: {path} (no cameras.bin / cameras.txt)")
-    from colmask.sparse.reconstruct import read_model
+    from colmask.io.colmap_model import read_model
 
     return read_model(path)
 

@@ -133,7 +133,7 @@ class _Model:
 
 
 def _load_model(model_dir: Path) -> _Model:
-    from colmask.sparse.reconstruct import read_model
+    from colmask.io.colmap_model import read_model
 
     model = read_model(model_dir)
     ids = list(model.points3D)

@@ -39,7 +39,7 @@ def cloud_figure(cloud_ply: Path, model_dir: Path, out: Path) -> Path | None:
     """The fused cloud seen along its thinnest axis from the cameras' side."""
     import open3d as o3d
 
-    from colmask.sparse.reconstruct import read_model
+    from colmask.io.colmap_model import read_model
 
     cloud = o3d.io.read_point_cloud(str(cloud_ply))
     points = np.asarray(cloud.points)

@@ -73,7 +73,7 @@ def undistort_masks(
     for path, what in ((dense / "sparse", "undistorted model"), (distorted_model, "model")):
         if not (path / "cameras.bin").is_file() and not (path / "cameras.txt").is_file():
             raise ColmaskError(f"{what} not found: {path} (no cameras.bin / cameras.txt)")
-    from colmask.sparse.reconstruct import read_model  # sparse imports this module
+    from colmask.io.colmap_model import read_model
 
     target = read_model(dense / "sparse")
     source = read_model(distorted_model)

@@ -68,7 +68,7 @@ def export_apd_input(
 
     ``depth_range`` (m) replaces every image's range from its sparse points.
     """
-    from colmask.sparse.reconstruct import read_model
+    from colmask.io.colmap_model import read_model
 
     sparse = workspace / "sparse"
     rec = read_model(sparse)

@@ -33,7 +33,7 @@ def require_cuda_pycolmap():
 def write_patch_match_config(workspace: Path) -> Path:
     """``stereo/patch-match.cfg`` with COLMAP's automatic sources for every image, unless
     there is one: image_undistorter writes it, other workspaces may lack it."""
-    from colmask.sparse.reconstruct import read_model
+    from colmask.io.colmap_model import read_model
 
     config = workspace / "stereo" / "patch-match.cfg"
     if not config.is_file():

@@ -128,7 +128,7 @@ class OpenMVSBackend(MVSBackend):
             raise TypeError(f"MVS backend 'openmvs': {exc}") from exc
 
     def run(self, workspace: Path, masks_dir: Path | None = None) -> Path:
-        from colmask.sparse.reconstruct import read_model
+        from colmask.io.colmap_model import read_model
 
         workspace = Path(workspace)
         interface = _binary(self.options, "InterfaceCOLMAP")
