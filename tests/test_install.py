@@ -119,7 +119,7 @@ def test_fresh_venv_without_cc_installs_and_runs_the_demo(tmp_path):
     env = _without_cc(tmp_path, [venv / "bin"])
     pip = [str(venv / "bin" / "python"), "-m", "pip", "install", "--disable-pip-version-check",
            "--quiet"]
-    # the torch release the project's machines hold (Makefile's TORCH), as make install does
+    # the torch release the project's machines hold (.ci/run's TORCH), as make install does then
     torch = f"torch=={importlib.metadata.version('torch').split('+')[0]}"
     for args in ([torch], [str(ROOT)]):
         proc = subprocess.run([*pip, *args], env=env, capture_output=True, text=True,
