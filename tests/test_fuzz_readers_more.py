@@ -2,8 +2,8 @@
 file an earlier run (or the user) wrote goes through them, so a corrupt one there is
 one ColmaskError naming the file too.
 
-tests/test_fuzz_readers.py fuzzes the readers themselves (``sparse.read_model``,
-``binary_io.read_json``, the database readers); here each caller gets the corruptions
+tests/test_fuzz_readers.py fuzzes the readers themselves (``io.colmap_model.read_model``,
+``io.binary.read_json``, the database readers); here each caller gets the corruptions
 that got past it before: a truncated or NaN-holding binary model that pycolmap reads
 without a word, and JSON that is no object or no JSON at all.
 """
