@@ -50,7 +50,9 @@ def main() -> int:
 
     import torch
 
-    from colmask.dense.patchmatch.estimator import PRESETS, FrameCache, PatchMatch
+    from colmask.dense.patchmatch.estimator import PatchMatch
+    from colmask.dense.patchmatch.frames import FrameCache
+    from colmask.dense.patchmatch.options import PRESETS
     from colmask.dense.validity import DenseMasks
     from colmask.dense.views import ViewSelectionOptions, depth_range, rank_sources
     from colmask.dense.workspace import read_workspace

@@ -16,14 +16,11 @@ import toy_dense_scene as toy
 
 from colmask.cli import main
 from colmask.dense.patchmatch.backend import PatchMatchBackend
-from colmask.dense.patchmatch.estimator import (
-    PRESETS,
-    FrameCache,
-    PatchMatch,
-    _Reference,
-    resolve_kernel,
-)
+from colmask.dense.patchmatch.estimator import PatchMatch, resolve_kernel
+from colmask.dense.patchmatch.frames import FrameCache
+from colmask.dense.patchmatch.frames import Reference as _Reference
 from colmask.dense.patchmatch.kernels import native
+from colmask.dense.patchmatch.options import PRESETS
 from colmask.dense.validity import DenseMasks
 from colmask.dense.views import ViewSelectionOptions, depth_range, rank_sources
 from colmask.dense.workspace import read_workspace
@@ -70,8 +67,8 @@ def _hypotheses(plane, kernel, affine, geometric=False, sources=4):
     ranked = [i for i, _ in rank_sources(ws, view, ViewSelectionOptions())[:sources]]
     options = dataclasses.replace(PRESETS["paper"], affine_window=affine, kernel=kernel)
     pm = PatchMatch(options, "cpu")
-    pm.gen = torch.Generator().manual_seed(0)
-    st = _Reference(cache.get(view, 1), depth_range(ws, view), torch.device("cpu"))
+    st = _Reference(cache.get(view, 1), depth_range(ws, view), torch.device("cpu"),
+                    torch.Generator().manual_seed(0))
     depths = None
     if geometric:
         depths = [gt["views"][i]["depth"].astype(np.float32) for i in ranked]

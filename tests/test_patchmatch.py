@@ -16,19 +16,13 @@ import toy_dense_scene as toy
 from colmask.cli import main
 from colmask.dense import run
 from colmask.dense.patchmatch.backend import PatchMatchBackend
-from colmask.dense.patchmatch.estimator import (
-    PRESETS,
-    FrameCache,
-    PatchMatch,
-    _compiled,
-    _propagation_regions,
-    _Reference,
-    affine_grid,
-    ncc_cost,
-    smooth_normals,
-    window_offsets,
-)
+from colmask.dense.patchmatch.estimator import PatchMatch, smooth_normals
+from colmask.dense.patchmatch.frames import FrameCache
+from colmask.dense.patchmatch.frames import Reference as _Reference
+from colmask.dense.patchmatch.kernels.base import _propagation_regions, window_offsets
+from colmask.dense.patchmatch.kernels.torch import _compiled, affine_grid, ncc_cost
 from colmask.dense.patchmatch.maps import read_result
+from colmask.dense.patchmatch.options import PRESETS
 from colmask.dense.validity import MASK_MARGIN, DenseMasks
 from colmask.dense.views import ViewSelectionOptions, depth_range, rank_sources
 from colmask.dense.workspace import read_workspace
@@ -176,7 +170,7 @@ def test_anchors_are_strong_and_mask_valid(plane):
     gen = torch.Generator().manual_seed(0)
     st.weak = torch.rand(st.H * st.W, generator=gen) < 0.5
     pm = PatchMatch(PRESETS["paper"], "cpu")
-    pm.gen = gen
+    st.gen = gen
     pm._find_anchors(st, 1)
     anchors = st.anchors[st.weak & st.valid]
     used = anchors[anchors >= 0]
@@ -202,11 +196,11 @@ def _ground_plane_warps(root, gt):
     mK = (normal / (-depth * (normal * st.rays[idx, None]).sum(-1))[..., None]) @ st.K_inv
     px, py = st.x[idx].float(), st.y[idx].float()
     pix = torch.stack([px, py, torch.ones_like(px)], 1)
-    offsets = pm.window.float()
+    offsets = pm.kernel.window.float()
     q = torch.stack([px + offsets[:, :1], py + offsets[:, 1:], torch.ones(len(offsets), len(idx))],
                     -1)  # [S x N x 3]
     exact, affine = [], []
-    for A, b, src in zip(pm.A, pm.b, pm.srcs, strict=True):
+    for A, b, src in zip(st.A, st.b, st.srcs, strict=True):
         H = (A - b[:, None] * mK[..., None, :])[:, 0]  # [N x 3 x 3]
         num = torch.einsum("nij,snj->sni", H, q)
         to_px = torch.tensor([(src.shape[1] - 1) / 2, (src.shape[0] - 1) / 2])
@@ -214,7 +208,7 @@ def _ground_plane_warps(root, gt):
         cols = [A[:, j] - b * mK[..., j, None] for j in (0, 1)]
         num_c = (pix @ A.T)[:, None, :] + b / depth[..., None]
         cols, num_c = [col.transpose(0, 1) for col in cols], num_c.transpose(0, 1)[None]
-        affine.append(affine_grid(*cols, num_c, pm.window_basis)[0] * to_px)
+        affine.append(affine_grid(*cols, num_c, pm.kernel.window_basis)[0] * to_px)
     return torch.stack(exact), torch.stack(affine)
 
 
@@ -224,7 +218,7 @@ def test_affine_warp_matches_the_exact_homography(plane):
     toy views (on crane-easy's downward views: 4e-5 px median, docs/dense.md)."""
     root, gt = plane
     exact, affine = _ground_plane_warps(root, gt)
-    centre = (PatchMatch(PRESETS["paper"]).window.abs().sum(1) == 2).nonzero()  # (+-1, +-1)
+    centre = (PatchMatch(PRESETS["paper"]).kernel.window.abs().sum(1) == 2).nonzero()  # (+-1, +-1)
     err = (exact - affine).norm(dim=-1)  # [V x S x N] px
     assert float(err[:, centre].max()) < 0.02
     assert float(err.median()) < 0.05 and float(err.max()) < 0.3
@@ -270,7 +264,7 @@ def test_compiled_cost_matches_eager(plane):
     assert torch.allclose(_compiled(ncc_cost)(*args), ncc_cost(*args), atol=1e-4)
     cols = [torch.randn(k, n, 3, generator=gen) for _ in range(2)]
     num = torch.randn(2, k, n, 3, generator=gen) + torch.tensor([0.0, 0.0, 3.0])
-    basis = PatchMatch(PRESETS["fast"]).window_basis
+    basis = PatchMatch(PRESETS["fast"]).kernel.window_basis
     grid = (*cols, num, basis)
     assert torch.allclose(_compiled(affine_grid)(*grid), affine_grid(*grid), atol=1e-5)
 

@@ -27,8 +27,10 @@ from typing import Any
 import numpy as np
 
 from colmask import executors
-from colmask.dense.patchmatch.estimator import FrameCache, PatchMatch, PatchMatchOptions
+from colmask.dense.patchmatch.estimator import PatchMatch
+from colmask.dense.patchmatch.frames import FrameCache
 from colmask.dense.patchmatch.maps import complete, read_result, write_result
+from colmask.dense.patchmatch.options import PatchMatchOptions
 from colmask.dense.validity import DenseMasks
 from colmask.dense.workspace import View, Workspace, read_workspace
 from colmask.errors import ColmaskError

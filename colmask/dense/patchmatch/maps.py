@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from colmask.dense.patchmatch.estimator import DepthResult
+from colmask.dense.patchmatch.frames import DepthResult
 from colmask.io.depth_maps import depth_map_path, normal_map_path, read_array, write_array
 
 

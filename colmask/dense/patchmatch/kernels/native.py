@@ -3,10 +3,14 @@
 PatchMatch's cost in PyTorch writes every window sample's coordinates and grey
 level to memory and reads them back several times; ``ncc.c`` keeps them in
 registers, which makes `paper` about 4 times faster on the CPU (docs/dense.md,
-"The native kernel"). It computes what ``PatchMatch._evaluate_batch`` computes with
-``_view_costs_torch``, the geometric term and ``_aggregate``, and what
-``_propagation_candidates`` and ``_window_stats_torch`` compute; those stay the reference
-and the CUDA path.
+"The native kernel"). :class:`NativeKernel` is the
+:class:`~colmask.dense.patchmatch.kernels.base.CostKernel` on it: ``cost``,
+``propagate`` and ``window_stats`` compute what ``TorchKernel``'s methods of those names
+compute (kernels/torch.py), which stay the reference and the CUDA path.
+
+Each C entry point takes one argument struct, mirrored here as a ``ctypes.Structure``
+(:class:`CostArgs`, :class:`PropagateArgs`, :class:`WindowStatsArgs`); a loaded library
+whose struct sizes differ from these is refused.
 
 The library is compiled with the system C compiler (``$CC``, else ``cc``) into
 ``$COLMASK_CACHE`` (default ``~/.cache/colmask``), once per source text, compiler,
@@ -31,6 +35,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from colmask.dense.patchmatch.frames import Reference
+from colmask.dense.patchmatch.kernels.base import CostKernel, WindowStats
 from colmask.errors import ColmaskError
 
 SOURCE = Path(__file__).with_name("ncc.c")
@@ -39,6 +45,10 @@ FLAGS = ("-O3", "-shared", "-fPIC", "-fno-math-errno")
 # compiler does not take -march=native
 ARCH_FLAGS = (("-march=native",), ())
 MIN_CHUNK = 4096  # pixels per thread below which splitting a call costs more than it gains
+NATIVE_BATCH = 1 << 16  # pixels per native call: ~25 MB of hypotheses and scratch at K = 12
+#: the calling convention of ncc.c's entry points, hashed into the library's cache key:
+#: 2 = one argument struct per call (1 was positional arguments)
+ABI = 2
 
 
 class NativeUnavailable(ColmaskError):
@@ -83,7 +93,8 @@ def build() -> Path:
     for arch in ARCH_FLAGS:
         flags = [*FLAGS, *arch]
         key = hashlib.sha256(b"\0".join(
-            [text, " ".join(cc + flags).encode(), platform.machine().encode(), _cpu()]
+            [text, " ".join(cc + flags).encode(), platform.machine().encode(), _cpu(),
+             f"abi{ABI}".encode()]
         )).hexdigest()[:16]
         lib = cache_dir() / f"colmask_ncc-{key}.so"
         if lib.is_file():
@@ -118,6 +129,42 @@ def _compile(cc: list[str], flags: list[str], lib: Path) -> None:
         Path(tmp).unlink(missing_ok=True)
 
 
+_P, _I, _F = ctypes.c_void_p, ctypes.c_int64, ctypes.c_float
+
+
+def _fields(spec: str, kind) -> list[tuple[str, type]]:
+    return [(name, kind) for name in spec.split()]
+
+
+class CostArgs(ctypes.Structure):
+    """ncc.c's CostArgs: colmask_cost's arguments (ncc.c's header comment), in its order."""
+
+    _fields_ = [("views", _P), ("V", _I), *_fields("K_r K_inv rays", _P),
+                *_fields("gw gmax", _F), ("idx", _P), *_fields("row HW", _I),
+                *_fields("depth normal", _P), *_fields("K N", _I), ("off", _P), ("S", _I),
+                *_fields("wt_all wr_all var_all", _P), ("na", _I), *_fields("anchors aoff", _P),
+                ("Sa", _I), *_fields("awt_all awr_all avar_all", _P), ("lam", _F),
+                ("exact", ctypes.c_int32), *_fields("good lo hi", _F),
+                *_fields("scratch scratch_ok out", _P)]
+
+
+class PropagateArgs(ctypes.Structure):
+    """ncc.c's PropagateArgs: colmask_propagate's arguments, in its order."""
+
+    _fields_ = [*_fields("cost depth normal rays", _P), *_fields("H W", _I), ("idx", _P),
+                ("N", _I), *_fields("off start", _P), ("R", _I), *_fields("z_out n_out", _P)]
+
+
+class WindowStatsArgs(ctypes.Structure):
+    """ncc.c's WindowStatsArgs: colmask_window_stats's arguments, in its order."""
+
+    _fields_ = [("gray", _P), *_fields("H W", _I), ("off", _P), ("S", _I),
+                *_fields("sigma_s sigma_c", _F), *_fields("w wr var", _P)]
+
+
+ARGS = (CostArgs, PropagateArgs, WindowStatsArgs)  # colmask_args_size's order
+
+
 @cache
 def _load() -> ctypes.CDLL | NativeUnavailable:
     """The library, or why there is none: a failed build is not retried in this process."""
@@ -131,16 +178,22 @@ def _load() -> ctypes.CDLL | NativeUnavailable:
         lib = ctypes.CDLL(str(path))
     except OSError as exc:
         return NativeUnavailable(f"cannot load {path}: {exc}")
-    p, i64, f32 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_float
-    lib.colmask_cost.argtypes = [p, i64, p, p, p, f32, f32, p, i64, i64, p, p, i64, i64, p,
-                                 i64, p, p, p, i64, p, p, i64, p, p, p, f32, ctypes.c_int32,
-                                 f32, f32, f32, p, p, p]
+    p, i64 = ctypes.c_void_p, ctypes.c_int64
+    try:
+        lib.colmask_args_size.argtypes, lib.colmask_args_size.restype = [ctypes.c_int32], i64
+        sizes = [lib.colmask_args_size(i) for i in range(len(ARGS))]
+    except AttributeError:  # a library of another calling convention
+        sizes = []
+    if sizes != [ctypes.sizeof(a) for a in ARGS]:
+        return NativeUnavailable(f"{path} does not match {SOURCE.name}'s argument structs "
+                                 "(a stale build: delete it)")
+    for name, args in (("colmask_cost", CostArgs), ("colmask_propagate", PropagateArgs),
+                       ("colmask_window_stats", WindowStatsArgs)):
+        getattr(lib, name).argtypes = [ctypes.POINTER(args)]
     lib.colmask_cost.restype = ctypes.c_int
-    lib.colmask_vectorised.argtypes, lib.colmask_vectorised.restype = [], ctypes.c_int
-    lib.colmask_propagate.argtypes = [p, p, p, p, i64, i64, p, i64, p, p, i64, p, p]
     lib.colmask_propagate.restype = None
-    lib.colmask_window_stats.argtypes = [p, i64, i64, p, i64, f32, f32, p, p, p]
     lib.colmask_window_stats.restype = ctypes.c_int
+    lib.colmask_vectorised.argtypes, lib.colmask_vectorised.restype = [], ctypes.c_int
     lib.colmask_quad.argtypes, lib.colmask_quad.restype = [p, i64, i64, p], None
     return lib
 
@@ -233,8 +286,8 @@ def cost(views: SourceViews, K_r, K_inv, rays, idx, row: int, depth, normal, win
     """Aggregated cost [N x K] of the hypotheses ``depth`` [N x K], ``normal`` [N x K x 3]
     at the reference pixels ``idx`` [N] (flat, ``row`` pixels a row; ``rays`` [HW x 3] every
     pixel's K_r^-1 p) over ``views``, +inf where no view counts (Eq. 17), the depth is out of range
-    or the plane is seen from behind: what ``PatchMatch._evaluate_batch`` computes.
-    ``stats``: the centre window's (w, wr [S x HW], var [HW]) of ``PatchMatch._window_stats``;
+    or the plane is seen from behind: what ``TorchKernel.cost`` computes.
+    ``stats``: the centre window's (w, wr [S x HW], var [HW]) of ``CostKernel.stats``;
     ``anchors``: None, or (flat anchor pixels [N x A], -1 = none; the anchor window
     [Sa x 2]; its stats likewise). The rest as ``ncc.c`` takes them (its header comment).
     Calls on more than ``MIN_CHUNK`` pixels per thread are split over
@@ -272,15 +325,19 @@ def cost(views: SourceViews, K_r, K_inv, rays, idx, row: int, depth, normal, win
         a, b = bounds[i], bounds[i + 1]
         scratch = torch.empty(len(views), k, b - a)
         scratch_ok = torch.empty(len(views) + 1, k, b - a, dtype=torch.uint8)
-        status = lib.colmask_cost(
-            ctypes.addressof(views.array), len(views), K_r.data_ptr(), K_inv.data_ptr(),
-            rays.data_ptr(), geometric_weight, geometric_max_px, ptr(idx[a:b]), row,
-            w.shape[1], ptr(depth[a:b]), ptr(normal[a:b]), k, b - a, window.data_ptr(),
-            len(window), ptr(w), ptr(wr), ptr(var), na,
-            None if a_idx is None else ptr(a_idx[a:b]), ptr(a_win),
-            0 if a_win is None else len(a_win), *(ptr(t) for t in a_stats), centre_weight,
-            int(exact), good, lo, hi, scratch.data_ptr(), scratch_ok.data_ptr(),
-            ptr(out[a:b]))
+        a_wt, a_wr, a_var = (ptr(t) for t in a_stats)
+        args = CostArgs(
+            views=ctypes.addressof(views.array), V=len(views), K_r=K_r.data_ptr(),
+            K_inv=K_inv.data_ptr(), rays=rays.data_ptr(), gw=geometric_weight,
+            gmax=geometric_max_px, idx=ptr(idx[a:b]), row=row, HW=w.shape[1],
+            depth=ptr(depth[a:b]), normal=ptr(normal[a:b]), K=k, N=b - a,
+            off=window.data_ptr(), S=len(window), wt_all=ptr(w), wr_all=ptr(wr),
+            var_all=ptr(var), na=na, anchors=None if a_idx is None else ptr(a_idx[a:b]),
+            aoff=ptr(a_win), Sa=0 if a_win is None else len(a_win), awt_all=a_wt,
+            awr_all=a_wr, avar_all=a_var, lam=centre_weight, exact=int(exact), good=good,
+            lo=lo, hi=hi, scratch=scratch.data_ptr(), scratch_ok=scratch_ok.data_ptr(),
+            out=ptr(out[a:b]))
+        status = lib.colmask_cost(ctypes.byref(args))
         if status != 0:
             raise MemoryError("the native kernel could not allocate its block buffers")
 
@@ -305,7 +362,7 @@ class Regions:
 
 
 def propagate(regions: Regions, cost, depth, normal, rays, shape: tuple[int, int], idx):
-    """``PatchMatch._propagate``'s candidates at the pixels ``idx`` [N] (flat in an image of
+    """``CostKernel.propagate``'s candidates at the pixels ``idx`` [N] (flat in an image of
     ``shape``): per region its lowest-cost neighbour's plane met along the pixel's ray,
     depth [N x R] and normal [N x R x 3]. ``cost``, ``depth`` [HW], ``normal``, ``rays``
     [HW x 3]: the current hypotheses."""
@@ -320,14 +377,16 @@ def propagate(regions: Regions, cost, depth, normal, rays, shape: tuple[int, int
         raise ValueError("native.propagate: a pixel outside the image")
     z = torch.empty(len(idx), len(regions))
     n = torch.empty(len(idx), len(regions), 3)
-    lib.colmask_propagate(cost.data_ptr(), depth.data_ptr(), normal.data_ptr(), rays.data_ptr(),
-                          h, w, idx.data_ptr(), len(idx), regions.offsets.data_ptr(),
-                          regions.start.data_ptr(), len(regions), z.data_ptr(), n.data_ptr())
+    lib.colmask_propagate(ctypes.byref(PropagateArgs(
+        cost=cost.data_ptr(), depth=depth.data_ptr(), normal=normal.data_ptr(),
+        rays=rays.data_ptr(), H=h, W=w, idx=idx.data_ptr(), N=len(idx),
+        off=regions.offsets.data_ptr(), start=regions.start.data_ptr(), R=len(regions),
+        z_out=z.data_ptr(), n_out=n.data_ptr())))
     return z, n
 
 
 def window_stats(gray, offsets, sigma_spatial: float, sigma_color: float):
-    """``PatchMatch._window_stats`` for every pixel of ``gray`` [H x W]: the bilateral
+    """``CostKernel.window_stats`` for every pixel of ``gray`` [H x W]: the bilateral
     weights w [S x HW] of the window ``offsets`` [S x 2] (integer px, clamped at the border),
     w times the samples minus their weighted mean [S x HW], and the weighted variance [HW]."""
     lib = _library()
@@ -337,9 +396,65 @@ def window_stats(gray, offsets, sigma_spatial: float, sigma_color: float):
         raise ValueError("native.window_stats: offsets must be [S x 2]")
     weights = torch.empty(len(offsets), h * w)
     centred, var = torch.empty_like(weights), torch.empty(h * w)
-    status = lib.colmask_window_stats(gray.data_ptr(), h, w, offsets.data_ptr(), len(offsets),
-                                      sigma_spatial, sigma_color, weights.data_ptr(),
-                                      centred.data_ptr(), var.data_ptr())
+    status = lib.colmask_window_stats(ctypes.byref(WindowStatsArgs(
+        gray=gray.data_ptr(), H=h, W=w, off=offsets.data_ptr(), S=len(offsets),
+        sigma_s=sigma_spatial, sigma_c=sigma_color, w=weights.data_ptr(),
+        wr=centred.data_ptr(), var=var.data_ptr())))
     if status != 0:
         raise MemoryError("the native kernel could not allocate its window buffer")
     return weights, centred, var
+
+
+class NativeKernel(CostKernel):
+    """The matching cost in ``ncc.c`` on the CPU (the library built and loaded by
+    ``load()`` first: ``estimator.resolve_kernel``)."""
+
+    name = "native"
+
+    def __init__(self, options, device: torch.device) -> None:
+        super().__init__(options, device)
+        if self.device.type != "cpu":
+            raise NativeUnavailable(f"the native kernel runs on the CPU, not {self.device}")
+        self.window_f, self.anchor_window_f = self.window.float(), self.anchor_window.float()
+        self.native_regions = Regions(self.regions)
+
+    def prepare(self, ref: Reference) -> SourceViews:
+        """Each source as ncc.c reads it: its 2 x 2 neighbourhood image, mask, depth map and
+        geometry."""
+        return SourceViews([
+            {"gray": s.gray, "valid": s.valid, "depth": d, "A": A,
+             "b": b, "K_inv": np.linalg.inv(s.K), "R": R, "t": t}
+            for s, d, A, b, (R, t) in zip(ref.srcs, ref.src_depth, ref.A, ref.b, ref.rel,
+                                          strict=True)
+        ])
+
+    def batch_pixels(self, k: int, samples: int) -> int:
+        """ncc.c keeps no samples in memory: its batches only bound the per-call overhead."""
+        return NATIVE_BATCH
+
+    def window_stats(self, ref: Reference, offsets: torch.Tensor) -> WindowStats:
+        """ncc.c's window statistics, without [N x S] sample tensors."""
+        return window_stats(ref.gray.reshape(ref.H, ref.W), offsets, self.o.sigma_spatial,
+                            self.o.sigma_color)
+
+    def cost(self, ref: Reference, idx: torch.Tensor, depth: torch.Tensor,
+             normal: torch.Tensor, anchors: torch.Tensor | None, good: float) -> torch.Tensor:
+        """The planes, the per-view costs, the geometric term and the aggregation in one
+        call of ``colmask_cost`` per thread."""
+        anchor_args = None
+        if anchors is not None:
+            anchor_args = (anchors, self.anchor_window_f, self.stats(ref, "anchor"))
+        o = self.o
+        return cost(
+            ref.prepared, ref.frame.K, ref.K_inv, ref.rays, idx, ref.W, depth, normal,
+            self.window_f, self.stats(ref, "centre"), anchor_args,
+            centre_weight=o.centre_weight, exact=not o.affine_window, good=good,
+            depth_range=(ref.lo, ref.hi),
+            geometric_weight=o.geometric_weight if ref.geometric else 0.0,
+            geometric_max_px=o.geometric_max_px,
+        )
+
+    def propagate(self, ref: Reference, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """ncc.c's candidates, without [N x M] index tensors."""
+        return propagate(self.native_regions, ref.cost, ref.depth, ref.normal, ref.rays,
+                         (ref.H, ref.W), idx)

@@ -1,6 +1,6 @@
-/* The matching cost of colmask's PatchMatch (patchmatch.py), as CPU loops.
+/* The matching cost of colmask's PatchMatch (estimator.py), as CPU loops.
  *
- * colmask_cost computes what PatchMatch._evaluate_batch computes in PyTorch: per
+ * colmask_cost computes what TorchKernel.cost (kernels/torch.py) computes: per
  * hypothesis k, pixel n and source view, the plane (n / d times K_r^-1), its homography,
  * the source window seen through it and sampled bilinearly (grid_sample with
  * align_corners and border padding), its bilateral-weighted NCC cost against the reference
@@ -10,10 +10,14 @@
  * grey level to memory and reads them back several times; here they stay in registers, and
  * the loops over a block of pixels vectorise (docs/dense.md, "The native kernel").
  *
- * Built by colmask/dense/native.py with the system C compiler on first use; no Python or
- * torch headers. All arrays C-contiguous; float32 unless said:
+ * Built by kernels/native.py with the system C compiler on first use; no Python or
+ * torch headers. Each entry point takes one argument struct (CostArgs, PropagateArgs,
+ * WindowStatsArgs below), which native.py mirrors as a ctypes.Structure field by field;
+ * colmask_args_size lets it check the layouts agree. colmask_cost's fields, all arrays
+ * C-contiguous; float32 unless said:
  *   views [V]           SourceView below, one per source (native.py's ctypes mirror)
  *   K_r, K_inv [3 x 3]  reference intrinsics and their inverse; rays [HW x 3] K_r^-1 p
+ *   gw, gmax            the geometric term's weight (0: none) and cap (px)
  *   idx [N] int64       reference pixels, flat in an image of row pixels and HW in all
  *   depth [N x K], normal [N x K x 3]: the hypotheses (camera frame)
  *   off [S x 2], wt_all, wr_all [S x HW], var_all [HW]: the centre window's samples
@@ -52,6 +56,9 @@ static inline float clampf(float v, float lo, float hi) {
 /* The loops over BLOCK pixels vectorise (AVX2 gathers where native.py's -march=native has
  * them). */
 #define INLINE static inline
+/* The entry points unpack their argument struct into these, compiled as they were when
+ * they took positional arguments (inlined, their float code could be contracted anew). */
+#define NOINLINE __attribute__((noinline))
 #define ALIGNED __attribute__((aligned(32)))
 
 typedef struct {
@@ -421,18 +428,43 @@ int colmask_vectorised(void) {
 #endif
 }
 
-/* Returns 0, or -1 when the block buffers cannot be allocated. */
-int colmask_cost(const SourceView *restrict views, int64_t V, const float *restrict K_r,
-                 const float *restrict K_inv, const float *restrict rays, float gw, float gmax,
-                 const int64_t *restrict idx, int64_t row, int64_t HW,
-                 const float *restrict depth, const float *restrict normal, int64_t K, int64_t N,
-                 const float *restrict off, int64_t S, const float *restrict wt_all,
-                 const float *restrict wr_all, const float *restrict var_all, int64_t na,
-                 const int64_t *restrict anchors, const float *restrict aoff, int64_t Sa,
-                 const float *restrict awt_all, const float *restrict awr_all,
-                 const float *restrict avar_all, float lam, int32_t exact, float good,
-                 float lo, float hi, float *restrict scratch, uint8_t *restrict scratch_ok,
-                 float *restrict out) {
+/* colmask_cost's arguments (the header comment); native.CostArgs mirrors it. */
+typedef struct {
+    const SourceView *views;
+    int64_t V;
+    const float *K_r, *K_inv, *rays;
+    float gw, gmax;
+    const int64_t *idx;
+    int64_t row, HW;
+    const float *depth, *normal;
+    int64_t K, N;
+    const float *off;
+    int64_t S;
+    const float *wt_all, *wr_all, *var_all;
+    int64_t na;
+    const int64_t *anchors;
+    const float *aoff;
+    int64_t Sa;
+    const float *awt_all, *awr_all, *avar_all;
+    float lam;
+    int32_t exact;
+    float good, lo, hi;
+    float *scratch;
+    uint8_t *scratch_ok;
+    float *out;
+} CostArgs;
+
+NOINLINE static int cost(const SourceView *restrict views, int64_t V, const float *restrict K_r,
+                         const float *restrict K_inv, const float *restrict rays, float gw,
+                         float gmax, const int64_t *restrict idx, int64_t row, int64_t HW,
+                         const float *restrict depth, const float *restrict normal, int64_t K,
+                         int64_t N, const float *restrict off, int64_t S,
+                         const float *restrict wt_all, const float *restrict wr_all,
+                         const float *restrict var_all, int64_t na, const int64_t *restrict anchors,
+                         const float *restrict aoff, int64_t Sa, const float *restrict awt_all,
+                         const float *restrict awr_all, const float *restrict avar_all, float lam,
+                         int32_t exact, float good, float lo, float hi, float *restrict scratch,
+                         uint8_t *restrict scratch_ok, float *restrict out) {
     Block blk;
     float *buffer = malloc(sizeof(float) * BLOCK * (2 * S + na * (2 * Sa + 4) + 4 * K));
     if (buffer == NULL) return -1;
@@ -481,17 +513,38 @@ int colmask_cost(const SourceView *restrict views, int64_t V, const float *restr
     return 0;
 }
 
+/* Returns 0, or -1 when the block buffers cannot be allocated. */
+int colmask_cost(const CostArgs *a) {
+    return cost(a->views, a->V, a->K_r, a->K_inv, a->rays, a->gw, a->gmax, a->idx, a->row,
+                a->HW, a->depth, a->normal, a->K, a->N, a->off, a->S, a->wt_all, a->wr_all,
+                a->var_all, a->na, a->anchors, a->aoff, a->Sa, a->awt_all, a->awr_all,
+                a->avar_all, a->lam, a->exact, a->good, a->lo, a->hi, a->scratch,
+                a->scratch_ok, a->out);
+}
+
 /* ACMM's propagation candidates (PatchMatch._propagate): for each pixel idx[n] (flat, W a
  * row) and region r (offsets off [M x 2], region r the rows start[r] to start[r + 1] - 1),
  * the neighbour of lowest cost (the first of equal ones; +inf outside the image), and its
  * plane [z_out [N x R], n_out [N x R x 3]] met along the pixel's ray: its own depth where
  * the plane does not face the ray, the pixel's own plane where the neighbour has no finite
- * cost. cost, depth [HW]; normal, rays [HW x 3]. */
-void colmask_propagate(const float *restrict cost, const float *restrict depth,
-                       const float *restrict normal, const float *restrict rays, int64_t H,
-                       int64_t W, const int64_t *restrict idx, int64_t N,
-                       const int32_t *restrict off, const int64_t *restrict start, int64_t R,
-                       float *restrict z_out, float *restrict n_out) {
+ * cost. cost, depth [HW]; normal, rays [HW x 3]. The arguments as one PropagateArgs
+ * (native.PropagateArgs mirrors it). */
+typedef struct {
+    const float *cost, *depth, *normal, *rays;
+    int64_t H, W;
+    const int64_t *idx;
+    int64_t N;
+    const int32_t *off;
+    const int64_t *start;
+    int64_t R;
+    float *z_out, *n_out;
+} PropagateArgs;
+
+NOINLINE static void propagate(const float *restrict cost, const float *restrict depth,
+                               const float *restrict normal, const float *restrict rays,
+                               int64_t H, int64_t W, const int64_t *restrict idx, int64_t N,
+                               const int32_t *restrict off, const int64_t *restrict start,
+                               int64_t R, float *restrict z_out, float *restrict n_out) {
     for (int64_t n = 0; n < N; ++n) {
         const int64_t p = idx[n], x = p % W, y = p / W;
         const float *ray = rays + 3 * p;
@@ -522,6 +575,11 @@ void colmask_propagate(const float *restrict cost, const float *restrict depth,
     }
 }
 
+void colmask_propagate(const PropagateArgs *a) {
+    propagate(a->cost, a->depth, a->normal, a->rays, a->H, a->W, a->idx, a->N, a->off, a->start,
+              a->R, a->z_out, a->n_out);
+}
+
 /* A grey level 0-255 times 256, rounded to even, in a uint16. */
 static inline uint64_t level(float g) {
     return (uint64_t)clampf(rintf(g * 256.0f), 0.0f, 65535.0f);
@@ -546,12 +604,22 @@ void colmask_quad(const float *restrict gray, int64_t H, int64_t W, uint64_t *re
  * (PatchMatch._window_stats): over the window's offsets off [S x 2] (clamped at the
  * border), the bilateral weights w [S x HW] (exp(-|o|^2 / 2 sigma_s^2 - (g - g_c)^2 /
  * 2 sigma_c^2), normalised to sum 1), w times the samples minus their weighted mean
- * wr [S x HW], and their weighted variance var [HW]. Returns 0, or -1 when its buffer
- * cannot be allocated. */
-int colmask_window_stats(const float *restrict gray, int64_t H, int64_t W,
-                          const int32_t *restrict off, int64_t S, float sigma_s,
-                          float sigma_c, float *restrict w, float *restrict wr,
-                          float *restrict var) {
+ * wr [S x HW], and their weighted variance var [HW]. The arguments as one WindowStatsArgs
+ * (native.WindowStatsArgs mirrors it). Returns 0, or -1 when its buffer cannot be
+ * allocated. */
+typedef struct {
+    const float *gray;
+    int64_t H, W;
+    const int32_t *off;
+    int64_t S;
+    float sigma_s, sigma_c;
+    float *w, *wr, *var;
+} WindowStatsArgs;
+
+NOINLINE static int window_stats(const float *restrict gray, int64_t H, int64_t W,
+                                 const int32_t *restrict off, int64_t S, float sigma_s,
+                                 float sigma_c, float *restrict w, float *restrict wr,
+                                 float *restrict var) {
     const int64_t HW = H * W;
     const float cs = 1.0f / (2.0f * sigma_s * sigma_s), cc = 1.0f / (2.0f * sigma_c * sigma_c);
     float *r = malloc(sizeof(float) * 2 * (size_t)S);
@@ -578,4 +646,20 @@ int colmask_window_stats(const float *restrict gray, int64_t H, int64_t W,
     }
     free(r);
     return 0;
+}
+
+int colmask_window_stats(const WindowStatsArgs *a) {
+    return window_stats(a->gray, a->H, a->W, a->off, a->S, a->sigma_s, a->sigma_c, a->w, a->wr,
+                        a->var);
+}
+
+/* sizeof CostArgs (0), PropagateArgs (1), WindowStatsArgs (2), -1 otherwise: native.py
+ * refuses a library whose structs do not match its ctypes mirrors. */
+int64_t colmask_args_size(int32_t which) {
+    switch (which) {
+    case 0: return (int64_t)sizeof(CostArgs);
+    case 1: return (int64_t)sizeof(PropagateArgs);
+    case 2: return (int64_t)sizeof(WindowStatsArgs);
+    default: return -1;
+    }
 }
