@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import sys
 import tempfile
-from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -72,8 +71,7 @@ def run_case(images: Path, gt: Path, ignore: Path | None, calibrated: bool):
     from colmask.masks.segmenters.geometry.segmenter import GeometrySegmenter
 
     sequence = list_images(images)
-    seg = GeometrySegmenter()
-    seg.options = replace(seg.options, soft_calibrated=calibrated)
+    seg = GeometrySegmenter(soft_calibrated=calibrated)
     border = border_mask(sequence)
     if ignore is not None and ignore.is_file():
         border |= cv2.imread(str(ignore), cv2.IMREAD_GRAYSCALE) == 0

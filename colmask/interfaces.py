@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import MISSING, dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar
 
@@ -22,11 +22,52 @@ if TYPE_CHECKING:
     from colmask.images import ImageSequence
 
 
+def option(default: Any = MISSING, help: str = "", *, unit: str = "",
+           default_factory: Any = MISSING) -> Any:
+    """A field of a component's ``Options``: its default, a one-line help and its unit
+    (``colmask plugins NAME`` prints all three)."""
+    return field(default=default, default_factory=default_factory,
+                 metadata={"help": help, "unit": unit})
+
+
+@dataclass(frozen=True, kw_only=True)
+class NoOptions:
+    """The options of a component that takes none."""
+
+
 class Component(ABC):
-    """Common to every registered component: a name users type and a one-line description."""
+    """Common to every registered component: a name users type, a one-line description,
+    the options it takes, and a report of what it did.
+
+    The one constructor rule: ``Options`` is a frozen dataclass whose fields each have a
+    default and ``metadata={"help": ..., "unit": ...}`` (:func:`option`).
+    ``Component(options=None, /, **overrides)`` stores ``self.options`` (the defaults, or
+    ``options``, with ``overrides`` replaced); a subclass that needs to set itself up
+    overrides ``__init__`` with the same signature and calls ``super().__init__`` first.
+    Build components through :func:`colmask.plugins.create`, which converts the command
+    line's ``--option KEY=VALUE`` strings and names the component and any bad option.
+    """
 
     name: ClassVar[str]
     description: ClassVar[str] = ""
+    Options: ClassVar[type] = NoOptions
+
+    def __init__(self, options: Any = None, /, **overrides: Any) -> None:
+        cls = type(self)
+        if options is None:
+            options = cls.Options()
+        elif not isinstance(options, cls.Options):
+            raise TypeError(f"{cls.__name__} takes a {cls.Options.__name__}, got "
+                            f"{type(options).__name__}")
+        try:
+            self.options = replace(options, **overrides) if overrides else options
+        except TypeError as exc:  # an undeclared option
+            raise TypeError(f"{getattr(cls, 'name', cls.__name__)!r}: {exc}") from exc
+
+    def report(self) -> dict[str, Any]:
+        """What the last run did (counts, warnings, ...), a JSON-ready dict the stage copies
+        into its report; empty by default."""
+        return {}
 
 
 # --- segmenters -----------------------------------------------------------------------------
@@ -57,23 +98,16 @@ class Segmenter(Component):
     so that the caller can write each mask as soon as it exists. The caller
     (``colmask.masks.generate.generate``) then applies :attr:`postprocess`, degenerate
     screening and the common border mask; a segmenter must not do that itself.
-    Options arrive as keyword arguments from the CLI or Python
-    (``masks_from``, ``device``, ``checkpoint``, ...); unknown ones raise.
+    Its options (``masks_from``, ``device``, ``checkpoint``, ...) are declared in
+    ``Options`` (:class:`Component`); :meth:`report` returns sequence-level statistics
+    after ``segment`` finished (pairs, warnings, ...).
     """
 
     #: clean-up applied to this segmenter's raw masks (Table A2 has per-baseline values)
     postprocess: ClassVar[PostprocessOptions] = PostprocessOptions()
 
-    def __init__(self, **options: Any) -> None:
-        if options:
-            raise TypeError(f"segmenter {self.name!r} takes no options, got {sorted(options)}")
-
     @abstractmethod
     def segment(self, sequence: ImageSequence) -> Iterator[Segmentation]: ...
-
-    def report(self) -> dict[str, Any]:
-        """Sequence-level statistics after ``segment`` finished (pairs, warnings, ...)."""
-        return {}
 
 
 # --- matchers -------------------------------------------------------------------------------
@@ -115,15 +149,21 @@ class MatchResult:
 class Matcher(Component):
     """Matches two RGB images, [H x W x 3] uint8 each."""
 
-    def __init__(self, **options: Any) -> None:
-        if options:
-            raise TypeError(f"matcher {self.name!r} takes no options, got {sorted(options)}")
-
     @abstractmethod
     def match(self, image0: np.ndarray, image1: np.ndarray) -> MatchResult: ...
 
 
 # --- dense ----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, kw_only=True)
+class MVSOptions:
+    """What ``colmask mvs`` gives every MVS backend (``colmask.dense.make_backend``); a
+    backend's ``Options`` extends this (changing defaults where its own differ)."""
+
+    preset: str = option("paper", "named parameter set ('paper' = Table A1)")
+    device: str = option("cpu", "cpu, cuda or cuda:N")
+    overwrite: bool = option(False, "recompute the maps of images that are complete")
 
 
 class MVSBackend(Component):
@@ -134,12 +174,12 @@ class MVSBackend(Component):
     and ``normal_maps/<name>.geometric.bin`` (camera frame, unit length) in
     COLMAP's binary format (``colmask.io.depth_maps``). ``masks_dir`` holds
     validity masks in the undistorted frame, COLMAP naming; None = no mask.
-    Returns the ``stereo`` folder.
+    Returns the ``stereo`` folder. Options: ``MVSOptions`` and the backend's own;
+    :meth:`report`, when not empty, becomes ``workspace/mvs_report.json`` (a backend
+    that writes its own report there returns an empty one).
     """
 
-    def __init__(self, **options: Any) -> None:
-        if options:
-            raise TypeError(f"MVS backend {self.name!r} takes no options, got {sorted(options)}")
+    Options: ClassVar[type] = MVSOptions
 
     @abstractmethod
     def run(self, workspace: Path, masks_dir: Path | None = None) -> Path: ...
@@ -150,12 +190,9 @@ class DepthFilter(Component):
 
     Reads depth (and normal, confidence) maps under ``workspace``, zeroes every
     pixel whose validity mask is 0, and writes copies under ``out`` (the
-    originals are untouched unless ``in_place``). Returns ``out``.
+    originals are untouched unless ``in_place``). Returns ``out``; :meth:`report` then
+    gives the counts ``filter_report.json`` records (images, depths zeroed, ...).
     """
-
-    def __init__(self, **options: Any) -> None:
-        if options:
-            raise TypeError(f"depth filter {self.name!r} takes no options, got {sorted(options)}")
 
     @abstractmethod
     def filter(

@@ -9,17 +9,23 @@ variable says so. Everything loads on first use, never at ``import colmask``.
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import importlib.metadata
+import json
 import os
 import sys
+import types
+import typing
 import warnings
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import pluggy
 
 from colmask import hookspecs
-from colmask.errors import UnknownComponentError
+from colmask.errors import ColmaskError, UnknownComponentError
 from colmask.interfaces import KINDS, Component
 
 DEFAULT_PLUGINS = (
@@ -199,3 +205,162 @@ def get(kind: str, name: str) -> type[Component]:
             "from a colmask checkout; see docs/plugins.md)"
         )
     raise UnknownComponentError(message)
+
+
+# --- options: one creation path for every kind ----------------------------------------------
+
+
+@dataclass(frozen=True)
+class OptionInfo:
+    """One declared option of a component: what ``colmask plugins NAME`` prints."""
+
+    name: str
+    type: str
+    default: Any
+    help: str
+    unit: str
+
+
+def _hints(options_cls: type) -> dict[str, Any]:
+    try:
+        return typing.get_type_hints(options_cls)
+    except Exception:  # an annotation that does not resolve: fall back to no conversion
+        return {f.name: Any for f in dataclasses.fields(options_cls)}
+
+
+def _default(f: dataclasses.Field) -> Any:
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    return None
+
+
+def _type_name(hint: Any) -> str:
+    if isinstance(hint, type):
+        return hint.__name__
+    return str(hint).replace("typing.", "").replace("pathlib.", "")
+
+
+def options_of(cls: type[Component]) -> list[OptionInfo]:
+    """The options component class ``cls`` declares, in declaration order."""
+    hints = _hints(cls.Options)
+    return [
+        OptionInfo(f.name, _type_name(hints.get(f.name, Any)), _default(f),
+                   f.metadata.get("help", ""), f.metadata.get("unit", ""))
+        for f in dataclasses.fields(cls.Options)
+    ]
+
+
+_TRUE, _FALSE = ("true", "yes", "on", "1"), ("false", "no", "off", "0")
+
+
+def _convert_one(value: Any, hint: Any) -> Any:
+    """``value`` as type ``hint``; strings (from ``--option KEY=VALUE``) are parsed, other
+    values (from Python, or numbers the command line already read) checked loosely."""
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(hint)
+        if value is None or (isinstance(value, str) and value.lower() == "none"
+                             and type(None) in args):
+            return None
+        real = [a for a in args if a is not type(None)]
+        if len(real) == 1:
+            return _convert_one(value, real[0])
+        for arg in real:  # a value already of one of the types stays as it is
+            if isinstance(arg, type) and isinstance(value, typing.get_origin(arg) or arg):
+                return value
+        return value  # several types, e.g. "person,car" or 0: the component parses it
+    if hint is Any or hint is None:
+        return value
+    target = origin or hint
+    if target is bool:
+        if isinstance(value, bool):
+            return value
+        text = str(value).strip().lower()
+        if text in _TRUE or text in _FALSE:
+            return text in _TRUE
+        raise ValueError(f"{value!r} is not a boolean (true/false)")
+    if target is int:
+        if isinstance(value, bool) or (isinstance(value, float) and not value.is_integer()):
+            raise ValueError(f"{value!r} is not an integer")
+        return int(value)
+    if target is float:
+        if isinstance(value, bool):
+            raise ValueError(f"{value!r} is not a number")
+        return float(value)
+    if target is str:
+        return value if isinstance(value, str) else str(value)
+    if isinstance(target, type) and issubclass(target, Path):
+        return Path(value).expanduser()
+    if target in (dict, list, tuple):
+        if isinstance(value, str):
+            try:
+                value = json.loads(value)
+            except json.JSONDecodeError:
+                if target is dict:
+                    raise ValueError(f"{value!r} is not a JSON object") from None
+                value = value.split()  # a list of words: extra_args="--a 1 --b"
+        if target is dict and not isinstance(value, dict):
+            raise ValueError(f"{value!r} is not a JSON object")
+        if target is not dict and not isinstance(value, (list, tuple)):
+            raise ValueError(f"{value!r} is not a JSON list")
+        items = [a for a in typing.get_args(hint) if a is not Ellipsis]
+        if target is not dict and items:  # tuple[float, float]: each item converted
+            value = [_convert_one(v, items[min(i, len(items) - 1)]) for i, v in enumerate(value)]
+        return target(value)
+    return value
+
+
+def build_options(options_cls: type, raw: dict[str, Any], owner: str, base: Any = None) -> Any:
+    """An ``options_cls`` instance from ``raw`` (strings from ``--option KEY=VALUE`` or
+    Python values), on top of ``base`` (an instance; default: the class's defaults); an
+    unknown key or a bad value is one ColmaskError naming ``owner``, the option and the
+    valid ones."""
+    fields = {f.name: f for f in dataclasses.fields(options_cls)}
+    hints = _hints(options_cls)
+    given = {str(k).replace("-", "_"): v for k, v in raw.items()}
+    unknown = sorted(set(given) - set(fields))
+    if unknown:
+        valid = ", ".join(fields) or "none"
+        raise ColmaskError(
+            f"{owner} does not take option(s) {', '.join(unknown)}; it takes: {valid} "
+            "(colmask plugins NAME lists them with their defaults)"
+        )
+    values = {}
+    for key, value in given.items():
+        try:
+            values[key] = _convert_one(value, hints.get(key, Any))
+        except (TypeError, ValueError) as exc:
+            raise ColmaskError(f"{owner} option {key}: {exc}") from None
+    try:
+        return options_cls(**values) if base is None else dataclasses.replace(base, **values)
+    except (TypeError, ValueError) as exc:
+        raise ColmaskError(f"{owner}: {exc}") from None
+
+
+def component_label(kind: str, name: str) -> str:
+    return f"{kind.replace('_', ' ')} {name!r}"
+
+
+def create(kind: str, name: str, **options: Any) -> Component:
+    """The registered ``kind`` component ``name`` built with ``options``: the one creation
+    path for every kind. Strings are converted to each declared option's type; an unknown
+    option or a bad value is a ColmaskError naming the component and the option."""
+    cls = get(kind, name)
+    label = component_label(kind, name)
+    built = build_options(cls.Options, options, label)
+    try:
+        return cls(built)
+    except TypeError as exc:  # a component whose __init__ breaks the rule
+        raise ColmaskError(f"{label} cannot be built from its options: {exc}") from None
+
+
+def takes(kind: str, name: str, option: str) -> bool:
+    """Whether component ``name`` declares ``option``."""
+    return any(f.name == option for f in dataclasses.fields(get(kind, name).Options))
+
+
+def find(name: str) -> list[Registered]:
+    """Every registered component called ``name``, of any kind."""
+    return [reg[name] for reg in registry().values() if name in reg]

@@ -25,7 +25,9 @@ else:  # pragma: no cover
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
-PLUGINS = sorted(p.parent for p in HERE.glob("colmask-*/pyproject.toml"))
+#: the tutorial's package (docs/writing-plugins.md), installed by tests/test_example_plugin.py
+EXAMPLE = HERE / "colmask-example"
+PLUGINS = sorted(p.parent for p in HERE.glob("colmask-*/pyproject.toml") if p.parent != EXAMPLE)
 
 
 def _component_names(package: Path) -> set[str]:
@@ -69,6 +71,17 @@ def test_plugin_package_metadata(folder):
     ]
     assert core_extras[extra], f"colmask[{extra}] installs nothing"
     assert not any(d.startswith("colmask-") for d in core_extras[extra])  # not on PyPI
+
+
+def test_example_package_metadata():
+    project = tomllib.loads((EXAMPLE / "pyproject.toml").read_text())["project"]
+    assert project["name"] == EXAMPLE.name and project["dependencies"] == ["colmask"]
+    (entry_name, target), = project["entry-points"]["colmask"].items()
+    assert entry_name == EXAMPLE.name
+    assert (EXAMPLE / (target.replace(".", "/") + ".py")).is_file()
+    assert _component_names(EXAMPLE / "colmask_example") == {
+        "example-brightness", "example-max-depth"}
+    assert not set(KNOWN_EXTRAS) & {"example-brightness", "example-max-depth"}
 
 
 def test_install_script_parses():

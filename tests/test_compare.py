@@ -7,7 +7,7 @@ a text COLMAP model, stage reports), so every number below is known.
 from __future__ import annotations
 
 import json
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -22,7 +22,7 @@ from colmask.compare import tables as compare_tables
 from colmask.errors import ColmaskError, UnknownComponentError
 from colmask.files import write_json
 from colmask.hookspecs import hookimpl
-from colmask.interfaces import Segmenter
+from colmask.interfaces import Segmenter, option
 from colmask.io.mask_files import write_mask
 from colmask.pipeline.state import RunOptions
 
@@ -145,8 +145,10 @@ def test_plan_grid_ablation_on_a_prompt_segmenter():
     name = "fake-prompter"
 
     class Prompter(Segmenter):
-        def __init__(self, *, grid: bool = True, preset: str = "paper"):
-            self.grid = grid
+        @dataclass(frozen=True, kw_only=True)
+        class Options:
+            grid: bool = option(True, "the grid test")
+            preset: str = option("paper", "preset")
 
         def segment(self, sequence):
             return iter(())
@@ -547,8 +549,9 @@ class ModelSegmenter(Segmenter):
 
     name = "test-model"
 
-    def __init__(self, *, device: str = "cpu") -> None:
-        self.device = device
+    @dataclass(frozen=True, kw_only=True)
+    class Options:
+        device: str = option("cpu", "where the model runs")
 
     def segment(self, sequence):
         return iter(())

@@ -221,7 +221,7 @@ def test_plane_and_parallax_explain_a_far_layer_that_one_homography_does_not(tmp
     explains it (``scene_explained``: share of textured pixels the scene's motion fits)."""
     sequence = write_two_depths(tmp_path / "images", 7)
     plain = GeometrySegmenter()
-    plain.options = dataclasses.replace(plain.options, parallax_sigma=0.0)
+    plain.config = dataclasses.replace(plain.config, parallax_sigma=0.0)
     explained_plain = [r.info["scene_explained"] for r in plain.segment(sequence)]
     results = list(GeometrySegmenter().segment(sequence))
     assert max(explained_plain) < 0.75

@@ -3,6 +3,7 @@ device flag (--mvs-device) apart from the segmenter's (--device)."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -15,7 +16,7 @@ from colmask.cli.run import run_options
 from colmask.errors import ColmaskError
 from colmask.hookspecs import hookimpl
 from colmask.images import list_images
-from colmask.interfaces import Segmentation, Segmenter
+from colmask.interfaces import Segmentation, Segmenter, option
 from colmask.pipeline.runner import check_options
 from colmask.pipeline.state import RunOptions
 
@@ -90,8 +91,9 @@ class ModelSegmenter(Segmenter):
 
     name = "test-model"
 
-    def __init__(self, *, device: str = "cpu") -> None:
-        self.device = device
+    @dataclass(frozen=True, kw_only=True)
+    class Options:
+        device: str = option("cpu", "where the model runs")
 
     def segment(self, sequence):
         for index, (w, h) in enumerate(sequence.sizes):

@@ -6,6 +6,8 @@ import argparse
 import importlib
 from pathlib import Path
 
+from colmask.errors import ColmaskError
+
 
 class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
     """Adds each option's default to its help, unless the help already says it or the
@@ -71,3 +73,35 @@ def add_dynamic(parser: argparse.ArgumentParser, dest: str) -> None:
 
 def add_json(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", type=Path, help="also write the metrics to this JSON file")
+
+
+def parse_options(pairs: list[str]) -> dict[str, object]:
+    """``["k=v", ...]`` -> dict; values that look like numbers or booleans are converted
+    (``colmask.plugins.create`` then converts each to the type its option declares)."""
+    options: dict[str, object] = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key:
+            raise ColmaskError(f"--option takes KEY=VALUE, got {pair!r}")
+        options[key.replace("-", "_")] = _convert(value)
+    return options
+
+
+def _convert(value: str) -> object:
+    lowered = value.lower()
+    if lowered in ("true", "false"):
+        return lowered == "true"
+    for kind in (int, float):
+        try:
+            return kind(value)
+        except ValueError:
+            pass
+    return value
+
+
+def add_options(parser: argparse.ArgumentParser, what: str) -> None:
+    """``--option KEY=VALUE``, repeatable: any option ``what`` declares."""
+    parser.add_argument(
+        "--option", action="append", default=[], metavar="KEY=VALUE",
+        help=f"any option of {what}, repeatable (`colmask plugins NAME` lists them)",
+    )

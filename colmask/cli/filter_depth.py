@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from colmask.cli.common import HelpFormatter, add_output
+from colmask.cli.common import HelpFormatter, add_options, add_output, parse_options
 from colmask.io.mask_files import FORMATS
 
 
@@ -27,11 +27,16 @@ def add_parser(subparsers) -> None:
     )
     parser.add_argument("--masks", type=Path, required=True, help="validity masks, 0 = invalid")
     add_output(parser, help="output folder (a fusion-ready workspace for --format colmap)")
-    parser.add_argument("--format", choices=FORMATS, default="colmap", help="depth-map format")
+    parser.add_argument(
+        "--format", default="colmap", metavar="NAME",
+        help=f"depth-map format: the depth filter of that name ({', '.join(FORMATS)}, or a "
+        "plugin's: colmask plugins)",
+    )
     parser.add_argument(
         "--in-place", action="store_true",
         help="overwrite the maps in DENSE; OUT then gets only the masks and the report",
     )
+    add_options(parser, "the depth filter (--format)")
     parser.set_defaults(func=run)
 
 
@@ -40,7 +45,7 @@ def run(args: argparse.Namespace) -> int:
 
     out = filter_depth(
         args.dense, args.masks, args.out, fmt=args.format, in_place=args.in_place,
-        overwrite=args.overwrite,
+        overwrite=args.overwrite, options=parse_options(args.option),
     )
     print(out)
     return 0

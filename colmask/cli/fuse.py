@@ -9,8 +9,10 @@ from colmask.cli.common import (
     HelpFormatter,
     add_dynamic,
     add_mask_margin,
+    add_options,
     add_output,
     add_preset,
+    parse_options,
 )
 from colmask.errors import ColmaskError
 
@@ -53,14 +55,14 @@ def add_parser(subparsers) -> None:
         help="each point and normal: the mean over its reference and supporting source pixels "
         "(ACMM), not the reference pixel's own (APD-MVS); docs/dense.md, \"Averaged points\"",
     )
+    add_options(parser, "fusion (any FusionOptions field, e.g. num_sources=6)")
     parser.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    import dataclasses
-
-    from colmask.dense.fusion import PRESETS, fuse
+    from colmask.dense.fusion import PRESETS, FusionOptions, fuse
     from colmask.files import output_lock
+    from colmask.plugins import build_options
 
     if args.near_occluder and args.masks is None:
         raise ColmaskError("--near-occluder needs --masks: it measures from their occluders")
@@ -75,9 +77,9 @@ def run(args: argparse.Namespace) -> int:
         "average": args.average,
         "dynamic": args.dynamic,
     }
-    options = dataclasses.replace(
-        PRESETS[args.preset], **{k: v for k, v in changes.items() if v is not None}
-    )
+    changes = {k: v for k, v in changes.items() if v is not None}
+    options = build_options(FusionOptions, {**changes, **parse_options(args.option)}, "fuse",
+                            base=PRESETS[args.preset])
     with output_lock(args.out):
         out = fuse(
             args.dense, args.out, masks_dir=args.masks, options=options, overwrite=args.overwrite,

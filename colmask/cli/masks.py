@@ -5,32 +5,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from colmask.cli.common import add_output
+from colmask.cli.common import add_options, add_output, parse_options
 from colmask.errors import ColmaskError
 from colmask.io.mask_files import FORMATS
-
-
-def parse_options(pairs: list[str]) -> dict[str, object]:
-    """``["k=v", ...]`` -> dict; values that look like numbers or booleans are converted."""
-    options: dict[str, object] = {}
-    for pair in pairs:
-        key, sep, value = pair.partition("=")
-        if not sep or not key:
-            raise ColmaskError(f"--option takes KEY=VALUE, got {pair!r}")
-        options[key.replace("-", "_")] = _convert(value)
-    return options
-
-
-def _convert(value: str) -> object:
-    lowered = value.lower()
-    if lowered in ("true", "false"):
-        return lowered == "true"
-    for kind in (int, float):
-        try:
-            return kind(value)
-        except ValueError:
-            pass
-    return value
 
 
 def add_segmenter_args(parser: argparse.ArgumentParser) -> None:
@@ -47,13 +24,11 @@ def add_segmenter_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--checkpoint", type=Path, help="local model checkpoint, for learned segmenters"
     )
-    parser.add_argument(
-        "--option", action="append", default=[], metavar="KEY=VALUE",
-        help="any other segmenter option, repeatable",
-    )
+    add_options(parser, "the segmenter")
 
 
 def segmenter_options(args: argparse.Namespace) -> dict[str, object]:
+    """The segmenter flags and ``--option`` pairs: one dict for ``plugins.create``."""
     return {
         "masks_from": args.masks_from,
         "device": args.device,

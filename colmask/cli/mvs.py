@@ -6,7 +6,14 @@ import argparse
 from pathlib import Path
 
 from colmask.cli.batch import add_scheduler
-from colmask.cli.common import HelpFormatter, add_mask_margin, add_overwrite, add_preset
+from colmask.cli.common import (
+    HelpFormatter,
+    add_mask_margin,
+    add_options,
+    add_overwrite,
+    add_preset,
+    parse_options,
+)
 
 
 def add_parser(subparsers) -> None:
@@ -74,6 +81,8 @@ def add_parser(subparsers) -> None:
     )
     add_mask_margin(parser)
     add_scheduler(parser, what="the depth maps' tasks (batches of reference views)")
+    add_options(parser, "the MVS backend (e.g. apd-mvs: apd_binary=PATH; openmvs: "
+                "openmvs_bin=DIR)")
     add_overwrite(parser)
     parser.set_defaults(func=run)
 
@@ -101,6 +110,7 @@ def run(args: argparse.Namespace) -> int:
             normal_smoothing=args.normal_smoothing,
             kernel=args.kernel,
             scheduler=args.scheduler,
+            options=parse_options(args.option),
         )
     report_path = Path(args.dense) / "mvs_report.json"
     if report_path.is_file():

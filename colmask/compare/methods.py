@@ -59,12 +59,7 @@ class Method:
 
 def _takes_device(name: str) -> bool:
     """Whether segmenter ``name`` runs a model, i.e. takes a ``device`` option."""
-    from colmask.masks.generate import segmenter_accepts
-
-    if name == GT:
-        return False
-    accepted = segmenter_accepts(name)
-    return accepted is None or "device" in accepted
+    return name != GT and plugins.takes("segmenter", name, "device")
 
 
 def _segmenter(name: str, gt: Path | None, extra: dict[str, dict[str, Any]]) -> dict[str, Any]:

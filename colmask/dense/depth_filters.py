@@ -29,6 +29,7 @@ import os
 import shutil
 import time
 from pathlib import Path, PurePosixPath
+from typing import Any
 
 import numpy as np
 
@@ -234,8 +235,19 @@ def _link_or_copy(src: Path, dst: Path) -> None:
         shutil.copytree(src, dst)
 
 
-class ColmapDepthFilter(DepthFilter):
-    """COLMAP maps; after :meth:`filter`, ``stats`` holds the counts for the report."""
+class _Counting(DepthFilter):
+    """A built-in filter: :meth:`report` gives the last :meth:`filter`'s counts."""
+
+    def __init__(self, options=None, /, **overrides) -> None:
+        super().__init__(options, **overrides)
+        self._counts: dict[str, int] = {}
+
+    def report(self) -> dict[str, int]:
+        return dict(self._counts)
+
+
+class ColmapDepthFilter(_Counting):
+    """COLMAP maps; after :meth:`filter`, :meth:`report` gives the counts."""
 
     name = "colmap"
     description = "COLMAP stereo/depth_maps + normal_maps (.bin) and StereoFusion.mask_path masks"
@@ -245,7 +257,7 @@ class ColmapDepthFilter(DepthFilter):
     ) -> Path:
         workspace, out = Path(workspace), Path(out)
         stereo_out = workspace / "stereo" if in_place else out / "stereo"
-        self.stats = mask_colmap_maps(
+        self._counts = mask_colmap_maps(
             workspace, masks_dir, stereo_out, fusion_masks=out / "masks"
         )
         if not in_place:
@@ -276,7 +288,7 @@ def _openmvs_mask_path(masks_dir: Path, image_path: str) -> Path:
     )
 
 
-class OpenMVSDepthFilter(DepthFilter):
+class OpenMVSDepthFilter(_Counting):
     name = "openmvs"
     description = "OpenMVS depth*.dmap (depth, normal, confidence) and DensifyPointCloud masks"
 
@@ -321,8 +333,8 @@ class OpenMVSDepthFilter(DepthFilter):
             write_dmap(path if in_place else out / path.name, data)
             mask_name = openmvs_mask_name(PurePosixPath(data.image_path.replace("\\", "/")).name)
             write_mask(out / "masks" / mask_name, valid_image)
-        self.stats = {"images": len(dmaps), "maps": len(dmaps), "valid_depths_before": total,
-                      "depths_zeroed": zeroed, "non_finite_depths_zeroed": non_finite}
+        self._counts = {"images": len(dmaps), "maps": len(dmaps), "valid_depths_before": total,
+                        "depths_zeroed": zeroed, "non_finite_depths_zeroed": non_finite}
         return out
 
 
@@ -331,24 +343,25 @@ class OpenMVSDepthFilter(DepthFilter):
 
 def filter_depth(
     workspace: str | Path, masks_dir: str | Path, out: str | Path, fmt: str = "colmap",
-    in_place: bool = False, overwrite: bool = False,
+    in_place: bool = False, overwrite: bool = False, options: dict[str, Any] | None = None,
 ) -> Path:
-    """Mask the depth maps of ``workspace`` (format ``fmt``) and write them under ``out``.
+    """Mask the depth maps of ``workspace`` (format ``fmt``: the registered depth filter of
+    that name, built with ``options``) and write them under ``out``.
 
     With ``in_place`` the maps in ``workspace`` are overwritten and ``out`` receives
-    only the fusion masks and ``filter_report.json``. Returns ``out``.
+    only the fusion masks and ``filter_report.json``, which records the filter's
+    :meth:`~colmask.interfaces.Component.report`. Returns ``out``.
     """
     from colmask import plugins
 
     workspace, masks_dir = Path(workspace), Path(masks_dir)
     if not workspace.is_dir():
         raise ColmaskError(f"workspace not found: {workspace}")
-    cls = plugins.get("depth_filter", fmt)
+    depth_filter = plugins.create("depth_filter", fmt, **(options or {}))
     start = time.perf_counter()
     out = prepare_output(out, overwrite=overwrite, inputs=[workspace, masks_dir])
-    depth_filter = cls()
     depth_filter.filter(workspace, masks_dir, out, in_place=in_place)
-    stats = getattr(depth_filter, "stats", {})
+    stats = depth_filter.report()
     write_json(out / "filter_report.json", {
         "format": fmt,
         "workspace": workspace.resolve(),

@@ -9,7 +9,6 @@ stage is cheap next to SfM and a segmenter may need every neighbour's frame.
 
 from __future__ import annotations
 
-import inspect
 from collections import Counter
 from pathlib import Path
 from typing import Any
@@ -20,7 +19,6 @@ from colmask import plugins
 from colmask.errors import ColmaskError
 from colmask.files import finish_output, prepare_output, write_image, write_json
 from colmask.images import ImageSequence, list_images
-from colmask.interfaces import Segmenter
 from colmask.io.mask_files import CAMERA_MASK, check_openmvs_names, mask_name, write_mask
 from colmask.masks import postprocess
 from colmask.progress import progress
@@ -31,42 +29,13 @@ PROMPTS = "prompts.json"
 SOFT = "soft"  # MASKS/soft/: 8-bit validity probabilities (--soft)
 
 
-def segmenter_accepts(name: str) -> set[str] | None:
-    """The options registered segmenter ``name`` takes; None when it takes any (``**options``)."""
-    cls = plugins.get("segmenter", name)
-    params = inspect.signature(cls.__init__).parameters
-    open_ended = cls.__init__ is not Segmenter.__init__ and any(
-        p.kind is p.VAR_KEYWORD for p in params.values()
-    )
-    if open_ended:
-        return None
-    return {
-        n for n, p in params.items()
-        if n != "self" and p.kind not in (p.VAR_KEYWORD, p.VAR_POSITIONAL)
-    }
-
-
 def make_segmenter(name: str, options: dict[str, Any] | None = None, preset: str | None = None):
-    """Instantiate a registered segmenter; bad options name the ones it takes."""
-    cls = plugins.get("segmenter", name)
+    """The registered segmenter ``name`` built with ``options`` (None values are left at
+    the segmenter's defaults); ``preset`` goes to a segmenter that declares one."""
     options = {k: v for k, v in (options or {}).items() if v is not None}
-    params = inspect.signature(cls.__init__).parameters
-    accepted = {
-        n for n, p in params.items()
-        if n != "self" and p.kind not in (p.VAR_KEYWORD, p.VAR_POSITIONAL)
-    }
-    if preset is not None and "preset" in accepted:
+    if preset is not None and plugins.takes("segmenter", name, "preset"):
         options.setdefault("preset", preset)
-    open_ended = cls.__init__ is not Segmenter.__init__ and any(
-        p.kind is p.VAR_KEYWORD for p in params.values()
-    )
-    unknown = set() if open_ended else set(options) - accepted
-    if unknown:
-        raise ColmaskError(
-            f"segmenter {name!r} does not take option(s) {', '.join(sorted(unknown))}; "
-            f"it takes: {', '.join(sorted(accepted)) or 'none'}"
-        )
-    return cls(**options)
+    return plugins.create("segmenter", name, **options)
 
 
 def border_mask(sequence: ImageSequence, threshold: int = postprocess.BORDER_THRESHOLD):

@@ -21,12 +21,13 @@ from __future__ import annotations
 
 import hashlib
 from collections import OrderedDict
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from colmask.hookspecs import hookimpl
-from colmask.interfaces import Matcher, MatchResult
+from colmask.interfaces import Matcher, MatchResult, option
 
 
 def _gray(image: np.ndarray, max_size: int) -> tuple[np.ndarray, float]:
@@ -47,22 +48,27 @@ class SiftMatcher(Matcher):
     name = "sift"
     description = "OpenCV SIFT, mutual nearest neighbours + ratio test (no weights)"
 
-    def __init__(
-        self,
-        *,
-        max_size: int = 1024,  # px, longest image side used for detection (0 = full size)
-        max_features: int = 4096,  # SIFT keypoints kept per image (COLMAP's default is 8192)
-        ratio: float = 0.85,  # Lowe's ratio d1/d2 above which a match is dropped
-        mutual: bool = True,  # keep only mutual nearest neighbours
-        contrast_threshold: float = 0.01,  # SIFT DoG contrast (OpenCV 0.04): low-contrast ground
-        cache: int = 4,  # images whose features are kept (a sequence reuses each twice)
-    ) -> None:
-        if not 0.0 < ratio <= 1.0:
-            raise ValueError(f"ratio must be in (0, 1], got {ratio}")
-        self.max_size, self.ratio, self.mutual = max_size, ratio, mutual
-        self._sift = cv2.SIFT_create(nfeatures=max_features, contrastThreshold=contrast_threshold)
+    @dataclass(frozen=True, kw_only=True)
+    class Options:
+        max_size: int = option(1024, "longest image side used for detection (0 = full size)",
+                               unit="px")
+        max_features: int = option(4096, "SIFT keypoints kept per image (COLMAP's: 8192)")
+        ratio: float = option(0.85, "Lowe's ratio d1/d2 above which a match is dropped")
+        mutual: bool = option(True, "keep only mutual nearest neighbours")
+        contrast_threshold: float = option(
+            0.01, "SIFT DoG contrast (OpenCV's 0.04): finds low-contrast ground")
+        cache: int = option(4, "images whose features are kept (a sequence reuses each twice)")
+
+    def __init__(self, options: Options | None = None, /, **overrides) -> None:
+        super().__init__(options, **overrides)
+        o = self.options
+        if not 0.0 < o.ratio <= 1.0:
+            raise ValueError(f"ratio must be in (0, 1], got {o.ratio}")
+        self.max_size, self.ratio, self.mutual = o.max_size, o.ratio, o.mutual
+        self._sift = cv2.SIFT_create(nfeatures=o.max_features,
+                                     contrastThreshold=o.contrast_threshold)
         self._cache: OrderedDict[tuple, tuple[np.ndarray, np.ndarray | None]] = OrderedDict()
-        self._cache_size = cache
+        self._cache_size = o.cache
 
     def features(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """Keypoints [N x 2] float32 (x, y) full-res px and descriptors [N x 128] float32."""

@@ -79,14 +79,13 @@ def _folder_gib(path: Path) -> float:
 def check_options(images: str | Path, options: RunOptions) -> None:
     """Every preset, backend, segmenter and option of the run, before any work: each stage
     would check its own only when it starts, after hours of the stages before it."""
-    from colmask import dense
+    from colmask import dense, plugins
     from colmask.sparse import reconstruct as sparse
 
     images = Path(images)
     list_images(images)  # exists, holds images of one size
     seg_options = {k: v for k, v in (options.segmenter_options or {}).items() if v is not None}
-    accepted = mask_stage.segmenter_accepts(options.segmenter)
-    if "device" in seg_options and accepted is not None and "device" not in accepted:
+    if "device" in seg_options and not plugins.takes("segmenter", options.segmenter, "device"):
         raise ColmaskError(
             f"segmenter {options.segmenter!r} runs no model: --device is for segmenters that "
             "do; the MVS stage's device is --mvs-device"

@@ -23,7 +23,6 @@ import re
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import cv2
 import numpy as np
@@ -32,7 +31,7 @@ from colmask.dense.depth_filters import check_same_frame, mask_colmap_maps, read
 from colmask.dense.external.process import resolve_binary, run_binary
 from colmask.errors import ColmaskError
 from colmask.files import write_text
-from colmask.interfaces import MVSBackend
+from colmask.interfaces import MVSBackend, MVSOptions, option
 from colmask.io import apd as apd_io
 from colmask.io.depth_maps import depth_map_path, normal_map_path, write_array
 from colmask.io.mask_files import colmap_mask_name
@@ -44,11 +43,20 @@ DONE = "colmask-done"  # in WORKSPACE/apd once the maps are converted: a rerun s
 
 
 @dataclass(frozen=True, kw_only=True)
-class ApdOptions:
-    apd_binary: str | None = None  # path to APD; default $COLMASK_APD_MVS, then `APD` on PATH
-    gpu_index: int = 0  # APD's second argument
-    max_sources: int = 20  # sources per reference in pair.txt (colmap2mvsnet's top 20)
-    timeout_s: float | None = None  # wall-clock limit for the APD run; None = none
+class ApdOptions(MVSOptions):
+    """APD-MVS has no parameters to set (its compiled-in values are compared with the
+    paper's Table A1 in the notes) and always runs on CUDA: ``preset`` is not used and
+    ``device`` only picks the GPU (cuda:N)."""
+
+    device: str = option("cuda", "cuda or cuda:N: the GPU APD runs on")
+    depth_range: tuple[float, float] | None = option(
+        None, "MIN MAX replacing every image's range from its sparse points", unit="m")
+    apd_binary: str | None = option(
+        None, f"path to APD (default ${ENV}, then `APD` on PATH)")
+    gpu_index: int | None = option(None, "APD's second argument (default: N of cuda:N, else 0)")
+    max_sources: int = option(20, "sources per reference in pair.txt (colmap2mvsnet's top 20)")
+    timeout_s: float | None = option(None, "wall-clock limit for the APD run (None = none)",
+                                     unit="s")
 
 
 @dataclass
@@ -234,39 +242,33 @@ class ApdMvsBackend(MVSBackend):
     name = "apd-mvs"
     description = "external APD-MVS binary (CUDA); masks on outputs and fusion only"
 
-    def __init__(
-        self, *, preset: str = "paper", device: str = "cuda", overwrite: bool = False,
-        depth_range: tuple[float, float] | None = None, **options: Any,
-    ) -> None:
-        # APD-MVS has no parameters to set (its compiled-in values are compared with the
-        # paper's Table A1 in the notes) and always runs on CUDA: ``preset`` is not used and
-        # ``device`` only picks the GPU (cuda:N)
-        gpu = device.partition(":")[2]
-        if gpu:
-            options.setdefault("gpu_index", int(gpu))
-        try:
-            self.options = ApdOptions(**{k: v for k, v in options.items() if v is not None})
-        except TypeError as exc:
-            raise TypeError(f"MVS backend 'apd-mvs': {exc}") from exc
-        self.overwrite, self.depth_range = overwrite, depth_range
+    Options = ApdOptions
+
+    @property
+    def gpu_index(self) -> int:
+        o = self.options
+        if o.gpu_index is not None:
+            return o.gpu_index
+        return int(o.device.partition(":")[2] or 0)
 
     def run(self, workspace: Path, masks_dir: Path | None = None) -> Path:
         workspace = Path(workspace)
         binary = resolve_binary(self.options.apd_binary, ENV, "APD", "APD-MVS")
         folder = workspace / "apd"
         stereo = workspace / "stereo"
-        if (folder / DONE).is_file() and not self.overwrite:
+        if (folder / DONE).is_file() and not self.options.overwrite:
             if masks_dir is not None:
                 mask_colmap_maps(workspace, Path(masks_dir), stereo)
             return stereo
         if folder.exists():  # start clean so that stale maps cannot leak in
             shutil.rmtree(folder)
-        apd = export_apd_input(workspace, folder, self.options.max_sources, self.depth_range)
+        apd = export_apd_input(workspace, folder, self.options.max_sources,
+                                 self.options.depth_range)
         if masks_dir is not None:  # checked now, before the long run
             write_fusion_blocks(apd, Path(masks_dir))
         keep = folder / "collected"
         run_binary(
-            [binary, folder, str(self.options.gpu_index)], "APD-MVS", folder,
+            [binary, folder, str(self.gpu_index)], "APD-MVS", folder,
             on_line=_Collector(folder / "APD", keep), timeout_s=self.options.timeout_s,
         )
         # the collected links first; builds that keep their maps leave them in APD/

@@ -8,13 +8,14 @@ pycolmap's PyPI wheels have no CUDA, and ``patch_match_stereo`` needs it.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from colmask.dense.depth_filters import mask_colmap_maps
 from colmask.errors import ColmaskError
 from colmask.files import write_text
-from colmask.interfaces import MVSBackend
+from colmask.interfaces import MVSBackend, MVSOptions, option
 
 
 def require_cuda_pycolmap():
@@ -42,31 +43,49 @@ def write_patch_match_config(workspace: Path) -> Path:
     return config
 
 
+@dataclass(frozen=True, kw_only=True)
+class ColmapOptions(MVSOptions):
+    """``preset`` is not mapped onto COLMAP's options (they are not the paper's method)."""
+
+    device: str = option("cuda", "cuda or cuda:N: the GPU COLMAP runs on")
+    depth_range: tuple[float, float] | None = option(
+        None, "MIN MAX: PatchMatchOptions depth_min, depth_max", unit="m")
+    max_image_size: int | None = option(
+        None, "PatchMatchOptions.max_image_size (None: COLMAP's)", unit="px")
+    window_radius: int | None = option(
+        None, "PatchMatchOptions.window_radius (None: COLMAP's)", unit="px")
+    num_iterations: int | None = option(None, "PatchMatchOptions.num_iterations")
+    patch_match: dict = option(
+        default_factory=dict, help="any other pycolmap.PatchMatchOptions field, a JSON "
+        "object, e.g. {\"filter_min_ncc\": 0.2}")
+
+
 class ColmapPatchMatchBackend(MVSBackend):
     """pycolmap.patch_match_stereo (CUDA), geometric maps, then colmask's mask filter."""
 
     name = "colmap"
     description = "COLMAP PatchMatch stereo via pycolmap (needs CUDA); masks on outputs only"
+    Options = ColmapOptions
 
-    def __init__(
-        self, *, preset: str = "paper", device: str = "cuda", overwrite: bool = False,
-        depth_range: tuple[float, float] | None = None, **options: Any,
-    ) -> None:
-        # any pycolmap.PatchMatchOptions field, e.g. max_image_size=2000, window_radius=5;
-        # ``preset`` is not mapped onto COLMAP's options (they are not the paper's method)
-        self.options = {k: v for k, v in options.items() if v is not None}
-        if depth_range is not None:
-            self.options["depth_min"], self.options["depth_max"] = depth_range
-        gpu = device.partition(":")[2]
+    def patch_match_options(self) -> dict[str, Any]:
+        """The pycolmap.PatchMatchOptions fields this backend sets."""
+        o = self.options
+        out = {k: getattr(o, k) for k in ("max_image_size", "window_radius", "num_iterations")
+               if getattr(o, k) is not None}
+        out.update(o.patch_match)
+        if o.depth_range is not None:
+            out["depth_min"], out["depth_max"] = o.depth_range
+        gpu = o.device.partition(":")[2]
         if gpu:
-            self.options.setdefault("gpu_index", gpu)
+            out.setdefault("gpu_index", gpu)
+        return out
 
     def run(self, workspace: Path, masks_dir: Path | None = None) -> Path:
         pycolmap = require_cuda_pycolmap()
         workspace = Path(workspace)
         options = pycolmap.PatchMatchOptions()
         options.geom_consistency = True
-        for key, value in self.options.items():
+        for key, value in self.patch_match_options().items():
             if not hasattr(options, key):
                 raise ColmaskError(f"unknown COLMAP PatchMatch option {key!r}")
             setattr(options, key, value)

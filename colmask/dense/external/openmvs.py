@@ -21,7 +21,6 @@ import os
 import shutil
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
-from typing import Any
 
 from colmask.dense.depth_filters import (
     check_same_frame,
@@ -32,7 +31,7 @@ from colmask.dense.depth_filters import (
 from colmask.dense.external.process import resolve_binary, run_binary
 from colmask.errors import ColmaskError
 from colmask.files import write_text
-from colmask.interfaces import MVSBackend
+from colmask.interfaces import MVSBackend, MVSOptions, option
 from colmask.io.depth_maps import depth_map_path, normal_map_path, write_array
 from colmask.io.mask_files import (
     OPENMVS_IGNORE_LABEL,
@@ -47,11 +46,22 @@ ENV = "COLMASK_OPENMVS_BIN"
 
 
 @dataclass(frozen=True, kw_only=True)
-class OpenMVSOptions:
-    openmvs_bin: str | None = None  # folder of InterfaceCOLMAP, DensifyPointCloud; else $ENV, PATH
-    resolution_level: int = 0  # DensifyPointCloud --resolution-level (0 = full size; its default 1)
-    extra_args: tuple[str, ...] = ()  # appended to DensifyPointCloud's command line
-    timeout_s: float | None = None  # per binary; None = no limit
+class OpenMVSOptions(MVSOptions):
+    """DensifyPointCloud picks its own depth range and device; its parameters go through
+    ``extra_args``, so the common ``preset`` and ``device`` are not used."""
+
+    device: str = option("cuda", "not used: DensifyPointCloud picks its device")
+    openmvs_bin: str | None = option(
+        None, f"folder of InterfaceCOLMAP and DensifyPointCloud (default ${ENV}, then PATH)")
+    resolution_level: int = option(
+        0, "DensifyPointCloud --resolution-level (0 = full size; its own default is 1)")
+    extra_args: tuple[str, ...] = option(
+        (), "appended to DensifyPointCloud's command line, e.g. \"--number-views 8\"")
+    timeout_s: float | None = option(None, "per binary (None = no limit)", unit="s")
+
+    def __post_init__(self) -> None:
+        if isinstance(self.extra_args, str):  # OpenMVSBackend(extra_args="--a 1") from Python
+            object.__setattr__(self, "extra_args", tuple(self.extra_args.split()))
 
 
 def _binary(options: OpenMVSOptions, name: str) -> Path:
@@ -113,19 +123,7 @@ class OpenMVSBackend(MVSBackend):
     name = "openmvs"
     description = "external OpenMVS InterfaceCOLMAP + DensifyPointCloud, --mask-path masks"
 
-    def __init__(
-        self, *, preset: str = "paper", device: str = "cuda", overwrite: bool = False,
-        depth_range: tuple[float, float] | None = None, **options: Any,
-    ) -> None:
-        # DensifyPointCloud picks its own depth range and device; its parameters go through
-        # ``extra_args``, so the common ``preset``/``device``/``depth_range`` are not used
-        options = {k: v for k, v in options.items() if v is not None}
-        if isinstance(options.get("extra_args"), str):
-            options["extra_args"] = tuple(options["extra_args"].split())
-        try:
-            self.options = OpenMVSOptions(**options)
-        except TypeError as exc:
-            raise TypeError(f"MVS backend 'openmvs': {exc}") from exc
+    Options = OpenMVSOptions
 
     def run(self, workspace: Path, masks_dir: Path | None = None) -> Path:
         from colmask.io.colmap_model import read_model

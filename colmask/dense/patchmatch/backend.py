@@ -45,7 +45,7 @@ from colmask.dense.workspace import Workspace, read_workspace
 from colmask.errors import ColmaskError
 from colmask.files import remove_partial_files, write_json, write_text
 from colmask.hookspecs import hookimpl
-from colmask.interfaces import MVSBackend
+from colmask.interfaces import MVSBackend, MVSOptions, option
 from colmask.io.binary import read_json
 from colmask.io.depth_maps import depth_map_path, read_array
 from colmask.reports.timing import StageTimer, gpu_peak_mib, peak_rss_mib
@@ -91,50 +91,68 @@ class PatchMatchBackend(MVSBackend):
     name = "patchmatch"
     description = "built-in mask-constrained PatchMatch (APD-MVS family), PyTorch CPU/CUDA"
 
-    def __init__(
-        self,
-        *,
-        preset: str = "paper",
-        device: str = "cpu",
-        depth_range: tuple[float, float] | None = None,
-        overwrite: bool = False,
-        options: PatchMatchOptions | None = None,
-        threads: int | None = None,
-        jobs: int | None = None,
-        compile: bool = False,
-        seed: int | None = None,
-        mask_margin: float = MASK_MARGIN,
-        normal_smoothing: int | None = None,
-        kernel: str | None = None,
-        scheduler: str | None = None,
-    ) -> None:
-        if options is None:
+    @dataclasses.dataclass(frozen=True, kw_only=True)
+    class Options(MVSOptions):
+        depth_range: tuple[float, float] | None = option(
+            None, "MIN MAX instead of the sparse points' range", unit="m")
+        threads: int | None = option(
+            None, "torch CPU threads per job (None: 1 with several jobs, else torch's)")
+        jobs: int | None = option(
+            None, "views matched at once (None: one per core on the CPU, at most 4; 1 on CUDA)")
+        compile: bool = option(False, "torch.compile the matching cost (one job at a time)")
+        seed: int | None = option(None, "base of the per-image random seeds (None: 0)")
+        mask_margin: float = option(
+            MASK_MARGIN, "occluder growth of the masks at a 640 px longest side", unit="px")
+        normal_smoothing: int | None = option(
+            None, "normal smoothing radius at the matching scale (None: the preset's; 0 = "
+            "off)", unit="px")
+        kernel: str | None = option(
+            None, f"matching cost implementation: {', '.join(KERNELS)} (None: auto)")
+        scheduler: str | None = option(
+            None, "where the tasks run: local:N or a Dask address (None: $COLMASK_SCHEDULER, "
+            "else local job processes)")
+        params: PatchMatchOptions | None = option(
+            None, "Python only: the whole PatchMatchOptions, instead of the preset's")
+
+    def __init__(self, options: Options | None = None, /, **overrides: Any) -> None:
+        if isinstance(overrides.get("options"), PatchMatchOptions):  # the older keyword
+            overrides["params"] = overrides.pop("options")
+        super().__init__(options, **overrides)
+        given = self.options
+        preset, device, depth_range = given.preset, given.device, given.depth_range
+        compile, seed, jobs = given.compile, given.seed, given.jobs
+        normal_smoothing, kernel = given.normal_smoothing, given.kernel
+        params = given.params
+        if params is not None and not isinstance(params, PatchMatchOptions):
+            raise ColmaskError("params takes a PatchMatchOptions (Python only); from the "
+                               "command line use --preset and the other options")
+        if params is None:
             if preset not in PRESETS:
                 raise ColmaskError(
                     f"unknown MVS preset {preset!r}; valid: {', '.join(sorted(PRESETS))}"
                 )
-            options = PRESETS[preset]
+            params = PRESETS[preset]
         if compile:
-            options = dataclasses.replace(options, compile=True)
-        if seed is not None:  # the base of the per-image seeds (options.seed, 0 by default)
-            options = dataclasses.replace(options, seed=int(seed))
+            params = dataclasses.replace(params, compile=True)
+        if seed is not None:  # the base of the per-image seeds (params.seed, 0 by default)
+            params = dataclasses.replace(params, seed=int(seed))
         if normal_smoothing is not None:
             if normal_smoothing < 0:
                 raise ColmaskError(
                     f"--normal-smoothing needs 0 or more px, got {normal_smoothing}"
                 )
-            options = dataclasses.replace(options, normal_smoothing=int(normal_smoothing))
+            params = dataclasses.replace(params, normal_smoothing=int(normal_smoothing))
         if kernel is not None:
             if kernel not in KERNELS:
                 raise ColmaskError(f"unknown --kernel {kernel!r}; valid: {', '.join(KERNELS)}")
-            options = dataclasses.replace(options, kernel=kernel)
+            params = dataclasses.replace(params, kernel=kernel)
         if jobs is not None and jobs < 1:
             raise ColmaskError(f"--jobs needs a positive count, got {jobs}")
         if compile and jobs is not None and jobs > 1:
             raise ColmaskError("--compile runs one job at a time (each job process would "
                                "compile anew): drop --jobs or --compile")
         # None = the local job processes; $COLMASK_SCHEDULER is read here (colmask.executors)
-        self.scheduler = executors.resolve(scheduler)
+        self.scheduler = executors.resolve(given.scheduler)
         if compile and self.scheduler is not None:
             raise ColmaskError("--compile runs one job at a time (each Dask worker would "
                                "compile anew): drop --scheduler or --compile")
@@ -144,13 +162,15 @@ class PatchMatchBackend(MVSBackend):
             )
         # an unknown or absent device fails here, before any work
         _device(device, here=self.scheduler is None)
-        self.preset, self.options, self.device_name = preset, options, device
-        self.fixed_range, self.overwrite = depth_range, overwrite
-        self.mask_margin = mask_margin  # px at 640 the occluders grow by (colmask.dense.validity)
+        #: the resolved PatchMatchOptions (``options`` are the backend's declared Options)
+        self.params = params
+        self.preset, self.device_name = preset, device
+        self.fixed_range, self.overwrite = depth_range, given.overwrite
+        self.mask_margin = given.mask_margin  # px at 640 the occluders grow by (dense.validity)
         # torch's CPU threads per job and the jobs (views matched at once); None = chosen
         # in run(): on the CPU one job per core with one thread each. On a machine shared
         # with other work, 1 and 1: idle-spinning torch threads starve each other
-        self.threads, self.jobs = threads, jobs
+        self.threads, self.jobs = given.threads, jobs
 
     def _parallelism(self, device) -> tuple[int, int | None]:
         """(jobs, torch threads or None = leave torch's setting) for this run."""
@@ -173,7 +193,7 @@ class PatchMatchBackend(MVSBackend):
                 stacklevel=3,
             )
             return 1, 1
-        if self.options.compile:
+        if self.params.compile:
             return 1, self.threads
         if self.jobs is None:
             jobs = 1 if self.threads is not None else min(cores, 4)
@@ -231,7 +251,7 @@ class PatchMatchBackend(MVSBackend):
             torch.cuda.reset_peak_memory_stats(device)
         timer = StageTimer()
         # the kernel is chosen (and the native one built) here, once, not in every job
-        o = self.options
+        o = self.params
         o = dataclasses.replace(o, kernel=resolve_kernel(
             "torch" if o.compile and o.kernel == "auto" else o.kernel, device))
         with timer("read_model"):

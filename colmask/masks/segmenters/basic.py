@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from colmask.errors import ColmaskError
 from colmask.images import ImageSequence
-from colmask.interfaces import Segmentation, Segmenter
+from colmask.interfaces import Segmentation, Segmenter, option
 from colmask.io.mask_files import find_masks, read_mask
 
 
@@ -34,10 +35,15 @@ class FolderSegmenter(Segmenter):
     name = "folder"
     description = "masks from an existing folder (--masks-from DIR, COLMAP naming, 0 = invalid)"
 
-    def __init__(self, *, masks_from: str | Path | None = None) -> None:
-        if masks_from is None:
+    @dataclass(frozen=True, kw_only=True)
+    class Options:
+        masks_from: Path | None = option(None, "the mask folder (--masks-from DIR; required)")
+
+    def __init__(self, options: Options | None = None, /, **overrides) -> None:
+        super().__init__(options, **overrides)
+        if self.options.masks_from is None:
             raise ColmaskError("the folder segmenter needs --masks-from DIR")
-        self.masks_from = Path(masks_from)
+        self.masks_from = Path(self.options.masks_from)
 
     def segment(self, sequence: ImageSequence) -> Iterator[Segmentation]:
         paths = find_masks(self.masks_from, sequence.names)  # all missing ones named up front

@@ -22,6 +22,7 @@ from __future__ import annotations
 import math
 from collections import Counter
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -30,7 +31,7 @@ import numpy as np
 
 from colmask.errors import ColmaskError, UnknownComponentError
 from colmask.images import ImageSequence
-from colmask.interfaces import Segmentation, Segmenter
+from colmask.interfaces import Segmentation, Segmenter, option
 from colmask.masks.postprocess import PRESETS as POSTPROCESS_PRESETS
 
 #: Darknet's coco.names, in class-id order
@@ -197,21 +198,31 @@ class YoloBoxSegmenter(Segmenter):
                    "(core), .pt (plugins/colmask-yolo); local weights")
     postprocess = POSTPROCESS_PRESETS["yolo-box"]
 
-    def __init__(
-        self,
-        *,
-        checkpoint: str | Path | None = None,  # .weights (with config=), .onnx or .pt (required)
-        config: str | Path | None = None,  # Darknet .cfg; default: <checkpoint stem>.cfg beside it
-        names: str | Path | None = None,  # class names, one a line; default coco.names beside,
-        # else COCO's 80 for an 80-class model
-        classes: str | int | list | None = None,  # names or ids, "person,car"; None = all
-        conf: float = 0.10,  # confidence threshold (Table A2: lowered from 0.25)
-        iou: float = 0.70,  # NMS IoU (Table A2)
-        max_det: int = 300,  # detections kept per image (Table A2)
-        imgsz: int | None = None,  # square input px; default: the cfg's, 640 for ONNX,
-        # 1280 for .pt (Table A2)
-        device: str | None = None,  # cpu / cuda; default cuda when present (Darknet, .pt)
-    ) -> None:
+    @dataclass(frozen=True, kw_only=True)
+    class Options:
+        checkpoint: Path | None = option(
+            None, "local weights: .weights (with config=), .onnx or .pt (required)")
+        config: Path | None = option(
+            None, "Darknet .cfg (default: <checkpoint stem>.cfg beside it)")
+        names: Path | None = option(
+            None, "class names, one a line (default: coco.names beside the weights, else "
+            "COCO's 80 for an 80-class model)")
+        classes: str | int | list | None = option(
+            None, "class names or ids to fill, \"person,car\" (None = all)")
+        conf: float = option(0.10, "confidence threshold (Table A2: lowered from 0.25)")
+        iou: float = option(0.70, "NMS IoU (Table A2)")
+        max_det: int = option(300, "detections kept per image (Table A2)")
+        imgsz: int | None = option(
+            None, "square input size (default: the cfg's, 640 for ONNX, 1280 for .pt, Table "
+            "A2)", unit="px")
+        device: str | None = option(
+            None, "cpu / cuda (default cuda when present; Darknet, .pt)")
+
+    def __init__(self, options: Options | None = None, /, **overrides: Any) -> None:
+        super().__init__(options, **overrides)
+        o = self.options
+        checkpoint, config, names, classes = o.checkpoint, o.config, o.names, o.classes
+        conf, iou, max_det, imgsz, device = o.conf, o.iou, o.max_det, o.imgsz, o.device
         if checkpoint is None:
             raise ColmaskError(
                 "yolo-box needs local weights: --checkpoint NET.weights --option config=NET.cfg "
@@ -350,13 +361,13 @@ def _ultralytics(path: Path, **options) -> Segmenter:
     from colmask import plugins
 
     try:
-        cls = plugins.get("segmenter", ULTRALYTICS)
+        plugins.get("segmenter", ULTRALYTICS)
     except UnknownComponentError:
         raise ColmaskError(
             f"{path.name}: .pt weights run on Ultralytics, which is not installed: pip install "
             "'colmask[yolo]' plugins/colmask-yolo (or pass Darknet .weights or an .onnx export)"
         ) from None
     try:
-        return cls(checkpoint=path, **options)
+        return plugins.create("segmenter", ULTRALYTICS, checkpoint=path, **options)
     except ImportError as exc:  # the plugin is installed, Ultralytics is not
         raise ColmaskError(str(exc)) from exc

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import typing
 from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
@@ -20,7 +21,7 @@ import numpy as np
 
 from colmask.errors import ColmaskError
 from colmask.images import ImageSequence
-from colmask.interfaces import Segmentation, Segmenter
+from colmask.interfaces import Segmentation, Segmenter, option
 from colmask.masks.postprocess import PRESETS as POSTPROCESS_PRESETS
 from colmask_sam2 import model as sam2_model
 
@@ -38,6 +39,29 @@ def check_points(points: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return points
 
 
+def _options() -> type:
+    """Its own options, then every PromptOptions field (None = the preset's value), e.g.
+    grid=false for the no-grid ablation."""
+    from colmask.masks.segmenters.geometry import prompts
+
+    own = [
+        ("checkpoint", Path | None, option(None, "local SAM2.1 checkpoint (required)")),
+        ("config", str, option(sam2_model.DEFAULT_CONFIG, "t, s, b+ or l (paper: l, Table A1)")),
+        ("device", str | None, option(None, "cpu / cuda (default cuda when present)")),
+        ("matcher", str, option("sift", "the prompts' matcher (colmask plugins: sift, ...)")),
+        ("matcher_options", dict[str, Any] | str | None,
+         option(None, "the matcher's options, a dict or a JSON object")),
+        ("preset", str, option("paper", "geometry.prompts.PRESETS name (paper = Table A1)")),
+        ("prompt_mode", str, option(
+            "joint", "joint: all points -> one mask (paper); per-point: union")),
+    ]
+    hints = typing.get_type_hints(prompts.PromptOptions)
+    extra = [(f.name, hints[f.name] | None, option(None, f"PromptOptions.{f.name} (None: the "
+                                                         "preset's)"))
+             for f in dataclasses.fields(prompts.PromptOptions)]
+    return dataclasses.make_dataclass("Options", own + extra, frozen=True, kw_only=True)
+
+
 class GeometrySam2Segmenter(Segmenter):
     """Geometric anomaly prompts -> SAM2.1 image predictor -> occluder masks."""
 
@@ -45,18 +69,23 @@ class GeometrySam2Segmenter(Segmenter):
     description = "geometric anomaly prompts as positive points into SAM2.1 (paper; checkpoint)"
     postprocess = POSTPROCESS_PRESETS["paper"]
 
-    def __init__(
-        self,
-        *,
-        checkpoint: str | Path | None = None,  # local SAM2.1 checkpoint (required)
-        config: str = sam2_model.DEFAULT_CONFIG,  # t, s, b+ or l (paper: l, Table A1)
-        device: str | None = None,  # cpu / cuda; default cuda when present
-        matcher: str = "sift",  # the prompts' matcher (colmask plugins list: sift, lightglue)
-        matcher_options: dict[str, Any] | str | None = None,  # its options (a dict or JSON)
-        preset: str = "paper",  # geometry.prompts.PRESETS name (paper = Table A1)
-        prompt_mode: str = "joint",  # joint: all points -> one mask (paper); per-point: union
-        **prompt_overrides: Any,  # PromptOptions fields, e.g. grid=False (the no-grid ablation)
-    ) -> None:
+    Options = _options()
+
+    def __init__(self, options: Any = None, /, **overrides: Any) -> None:
+        from colmask.masks.segmenters.geometry import prompts
+
+        fields = [f.name for f in dataclasses.fields(prompts.PromptOptions)]
+        unknown = set(overrides) - {f.name for f in dataclasses.fields(self.Options)}
+        if unknown:  # from Python; plugins.create names the valid options itself
+            raise ColmaskError(
+                f"segmenter {self.name!r} does not take option(s) {', '.join(sorted(unknown))}; "
+                f"prompt options are: {', '.join(sorted(fields))}"
+            )
+        super().__init__(options, **overrides)
+        o = self.options
+        checkpoint, config, device, matcher = o.checkpoint, o.config, o.device, o.matcher
+        matcher_options, preset, prompt_mode = o.matcher_options, o.preset, o.prompt_mode
+        prompt_overrides = {k: getattr(o, k) for k in fields if getattr(o, k) is not None}
         if prompt_mode not in PROMPT_MODES:
             raise ColmaskError(f"prompt_mode must be one of {', '.join(PROMPT_MODES)}")
         self.config_name = sam2_model.resolve_config(config)
@@ -146,7 +175,7 @@ class GeometrySam2Segmenter(Segmenter):
         from colmask.masks.segmenters.geometry.prompts import sequence_prompts
 
         options = self.prompt_options()
-        matcher = plugins.get("matcher", self.matcher_name)(**self.matcher_options)
+        matcher = plugins.create("matcher", self.matcher_name, **self.matcher_options)
         for found in sequence_prompts(sequence, matcher, options):
             width, height = sequence.sizes[found.index]
             # a keypoint rescaled to full resolution may land a hair outside the frame

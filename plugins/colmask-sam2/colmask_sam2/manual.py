@@ -28,7 +28,7 @@ import numpy as np
 
 from colmask.errors import ColmaskError
 from colmask.images import ImageSequence
-from colmask.interfaces import Segmentation, Segmenter
+from colmask.interfaces import Segmentation, Segmenter, option
 from colmask.masks.postprocess import PRESETS as POSTPROCESS_PRESETS
 from colmask_sam2 import model as sam2_model
 from colmask_sam2.geometry import check_points
@@ -132,16 +132,20 @@ class ManualSam2Segmenter(Segmenter):
     description = "user prompts file propagated by the SAM2.1 video predictor (needs a checkpoint)"
     postprocess = POSTPROCESS_PRESETS["manual-sam2"]
 
-    def __init__(
-        self,
-        *,
-        prompts: str | Path | None = None,  # the user prompts file (JSON, see README)
-        checkpoint: str | Path | None = None,  # local SAM2.1 checkpoint (required)
-        config: str = sam2_model.DEFAULT_CONFIG,  # t, s, b+ or l (paper: l, Table A2)
-        device: str | None = None,  # cpu / cuda; default cuda when present
-        offload_video_to_cpu: bool = True,  # keep decoded frames in RAM, not GPU memory
-        jpeg_quality: int = 95,  # of the temporary frames the video predictor reads
-    ) -> None:
+    @dataclass(frozen=True, kw_only=True)
+    class Options:
+        prompts: Path | None = option(None, "the user prompts file (JSON, see README; required)")
+        checkpoint: Path | None = option(None, "local SAM2.1 checkpoint (required)")
+        config: str = option(sam2_model.DEFAULT_CONFIG, "model size: t, s, b+ or l (Table A2: l)")
+        device: str | None = option(None, "cpu / cuda (default cuda when present)")
+        offload_video_to_cpu: bool = option(True, "keep decoded frames in RAM, not GPU memory")
+        jpeg_quality: int = option(95, "of the temporary frames the video predictor reads")
+
+    def __init__(self, options: Options | None = None, /, **overrides: Any) -> None:
+        super().__init__(options, **overrides)
+        o = self.options
+        prompts, checkpoint, config, device = o.prompts, o.checkpoint, o.config, o.device
+        offload_video_to_cpu, jpeg_quality = o.offload_video_to_cpu, o.jpeg_quality
         if prompts is None:
             raise ColmaskError("manual-sam2 needs a prompts file: --option prompts=FILE.json")
         self.prompts_path = Path(prompts)

@@ -21,6 +21,7 @@ import json
 import os
 from collections import Counter
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +29,7 @@ import numpy as np
 
 from colmask.errors import ColmaskError
 from colmask.images import ImageSequence
-from colmask.interfaces import Segmentation, Segmenter
+from colmask.interfaces import Segmentation, Segmenter, option
 from colmask.masks.postprocess import PRESETS as POSTPROCESS_PRESETS
 
 BACKENDS = ("auto", "sam3", "grounding-sam")
@@ -87,20 +88,27 @@ class TextPromptSegmenter(Segmenter):
     description = "text prompt (default 'hook') via SAM3, or GroundingDINO + SAM (local models)"
     postprocess = POSTPROCESS_PRESETS["text-prompt"]
 
-    def __init__(
-        self,
-        *,
-        prompt: str = "hook",  # the open-vocabulary concept (Table A2)
-        checkpoint: str | Path | None = None,  # SAM3 folder (Sam3Model + Sam3Processor)
-        detector: str | Path | None = None,  # GroundingDINO folder (model + processor)
-        sam: str | Path | None = None,  # SAM v1 folder (SamModel + SamProcessor)
-        backend: str = "auto",  # auto: sam3 with torchvision and a checkpoint, else grounding
-        threshold: float = 0.05,  # SAM3 concept confidence (Table A2)
-        mask_threshold: float = 0.5,  # SAM3 mask probability threshold (Table A2)
-        box_threshold: float = 0.35,  # GroundingDINO box score (its usual default)
-        text_threshold: float = 0.25,  # GroundingDINO phrase score (its usual default)
-        device: str | None = None,  # cpu / cuda; default cuda when present
-    ) -> None:
+    @dataclass(frozen=True, kw_only=True)
+    class Options:
+        prompt: str = option("hook", "the open-vocabulary concept (Table A2)")
+        checkpoint: Path | None = option(None, "SAM3 folder (Sam3Model + Sam3Processor)")
+        detector: Path | None = option(None, "GroundingDINO folder (model + processor)")
+        sam: Path | None = option(None, "SAM v1 folder (SamModel + SamProcessor)")
+        backend: str = option(
+            "auto", "auto: sam3 with torchvision and a checkpoint, else grounding")
+        threshold: float = option(0.05, "SAM3 concept confidence (Table A2)")
+        mask_threshold: float = option(0.5, "SAM3 mask probability threshold (Table A2)")
+        box_threshold: float = option(0.35, "GroundingDINO box score (its usual default)")
+        text_threshold: float = option(0.25, "GroundingDINO phrase score (its usual default)")
+        device: str | None = option(None, "cpu / cuda; default cuda when present")
+
+    def __init__(self, options: Options | None = None, /, **overrides: Any) -> None:
+        super().__init__(options, **overrides)
+        o = self.options
+        prompt, checkpoint, detector = o.prompt, o.checkpoint, o.detector
+        sam, backend, threshold = o.sam, o.backend, o.threshold
+        mask_threshold, box_threshold = o.mask_threshold, o.box_threshold
+        text_threshold, device = o.text_threshold, o.device
         if backend not in BACKENDS:
             raise ColmaskError(
                 f"unknown text-prompt backend {backend!r}; valid: {', '.join(BACKENDS)}"

@@ -21,6 +21,7 @@ import sys
 import tempfile
 from collections import Counter
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -29,7 +30,7 @@ import numpy as np
 
 from colmask.errors import ColmaskError
 from colmask.images import ImageSequence
-from colmask.interfaces import Segmentation, Segmenter
+from colmask.interfaces import Segmentation, Segmenter, option
 from colmask.masks.postprocess import PRESETS as POSTPROCESS_PRESETS
 from colmask.masks.segmenters.yolo_box import box_segmentations, fill_boxes
 
@@ -58,17 +59,23 @@ class YoloBoxSegmenter(Segmenter):
     description = "Ultralytics YOLO boxes filled as occluders (AGPL-3.0; local .pt weights)"
     postprocess = POSTPROCESS_PRESETS["yolo-box"]
 
-    def __init__(
-        self,
-        *,
-        checkpoint: str | Path | None = None,  # local YOLO .pt weights (required)
-        classes: str | int | list | None = None,  # names or ids, "hook,person"; None = all
-        conf: float = 0.10,  # confidence threshold (Table A2: lowered from 0.25)
-        iou: float = 0.70,  # NMS IoU (Table A2)
-        max_det: int = 300,  # detections kept per image (Table A2)
-        imgsz: int = 1280,  # letterbox size of inference (Table A2; trained at 640)
-        device: str | None = None,  # cpu / cuda / 0; default cuda when present
-    ) -> None:
+    @dataclass(frozen=True, kw_only=True)
+    class Options:
+        checkpoint: Path | None = option(None, "local YOLO .pt weights (required)")
+        classes: str | int | list | None = option(
+            None, "names or ids, \"hook,person\"; None = all")
+        conf: float = option(0.10, "confidence threshold (Table A2: lowered from 0.25)")
+        iou: float = option(0.70, "NMS IoU (Table A2)")
+        max_det: int = option(300, "detections kept per image (Table A2)")
+        imgsz: int = option(1280, "letterbox size of inference (Table A2; trained at 640)")
+        device: str | None = option(None, "cpu / cuda / 0; default cuda when present")
+
+    def __init__(self, options: Options | None = None, /, **overrides: Any) -> None:
+        super().__init__(options, **overrides)
+        o = self.options
+        checkpoint, classes, conf = o.checkpoint, o.classes, o.conf
+        iou, max_det, imgsz = o.iou, o.max_det, o.imgsz
+        device, = o.device
         if checkpoint is None:
             raise ColmaskError(
                 "yolo-box needs local weights: --checkpoint PATH.pt (e.g. a YOLOv8s "

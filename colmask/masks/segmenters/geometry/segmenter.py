@@ -42,7 +42,7 @@ import numpy as np
 from colmask import plugins
 from colmask.errors import ColmaskError
 from colmask.images import ImageSequence
-from colmask.interfaces import Segmentation, Segmenter
+from colmask.interfaces import Segmentation, Segmenter, option
 from colmask.masks.segmenters.geometry import cues, parallax, regions
 from colmask.masks.segmenters.geometry.prompts import PRESETS as PROMPT_PRESETS
 from colmask.masks.segmenters.geometry.prompts import (
@@ -64,8 +64,10 @@ class GeometryOptions:
 
     prompts: PromptOptions = field(default_factory=PromptOptions)  # sparse stage (Table A1)
     work_size: int = 640  # px, longest side at which flow and segmentation run
-    match_size: int = 800  # px, longest side for the sift matcher's detection (speed)
-    match_features: int = 2048  # sift keypoints per image (speed: SIFT dominates the stage)
+    #: per matcher, the options this preset gives it (the user's ``matcher_options`` go on
+    #: top): sift detects at 800 px and keeps 2048 keypoints, for speed (SIFT dominates)
+    matchers: dict[str, dict[str, Any]] = field(
+        default_factory=lambda: {"sift": {"max_size": 800, "max_features": 2048}})
     flow_preset: str = "medium"  # DIS preset: ultrafast, fast or medium
     flow_cue: bool = True  # dense epipolar test of the optical flow (moving occluders)
     epipolar_low: float = 1.0  # x RANSAC threshold: epipolar term starts rising here ...
@@ -127,7 +129,8 @@ _FLOW_PRESETS = {
 PRESETS: dict[str, GeometryOptions] = {
     "paper": GeometryOptions(prompts=replace(PROMPT_PRESETS["paper"], stationary_cue=True)),
     "fast": GeometryOptions(
-        prompts=PROMPT_PRESETS["fast"], work_size=480, match_size=640, match_features=1024,
+        prompts=PROMPT_PRESETS["fast"], work_size=480,
+        matchers={"sift": {"max_size": 640, "max_features": 1024}},
         flow_preset="fast",
         still_offsets=3,
         snap_window=45,
@@ -141,37 +144,46 @@ class GeometrySegmenter(Segmenter):
     name = "geometry"
     description = "geometric anomaly prompts, dense flow and stillness tests (no weights)"
 
-    def __init__(
-        self,
-        *,
-        preset: str = "paper",
-        matcher: str = "sift",
-        grid: bool | None = None,
-        stationary_cue: bool | None = None,
-        work_size: int | None = None,
-    ) -> None:
-        if preset not in PRESETS:
-            raise ColmaskError(f"unknown geometry preset {preset!r}; valid: {', '.join(PRESETS)}")
-        options = PRESETS[preset]
-        if grid is not None:
-            options = replace(options, prompts=replace(options.prompts, grid=bool(grid)))
-        if stationary_cue is not None:
-            cue = bool(stationary_cue)
-            options = replace(
-                options, stationary_cue=cue,
-                prompts=replace(options.prompts, stationary_cue=cue),
+    @dataclass(frozen=True, kw_only=True)
+    class Options:
+        preset: str = option("paper", "GeometryOptions preset: paper (Table A1) or fast")
+        matcher: str = option("sift", "the prompts' matcher (colmask plugins: sift, ...)")
+        matcher_options: dict = option(
+            default_factory=dict, help="the matcher's options, a JSON object, on top of the "
+            "preset's for that matcher (sift: max_size 800, max_features 2048)")
+        grid: bool | None = option(None, "grid-cell vote test of the prompts (None: preset's)")
+        stationary_cue: bool | None = option(
+            None, "the photometric stillness cue (None: the preset's, on)")
+        work_size: int | None = option(
+            None, "longest side at which flow and segmentation run (None: the preset's, 640)",
+            unit="px")
+        soft_calibrated: bool | None = option(
+            None, "--soft: the calibrated probability, not the raw anomaly score (None: on)")
+
+    def __init__(self, options: Options | None = None, /, **overrides: Any) -> None:
+        super().__init__(options, **overrides)
+        given = self.options
+        if given.preset not in PRESETS:
+            raise ColmaskError(
+                f"unknown geometry preset {given.preset!r}; valid: {', '.join(PRESETS)}")
+        config = PRESETS[given.preset]
+        if given.grid is not None:
+            config = replace(config, prompts=replace(config.prompts, grid=given.grid))
+        if given.stationary_cue is not None:
+            cue = given.stationary_cue
+            config = replace(
+                config, stationary_cue=cue, prompts=replace(config.prompts, stationary_cue=cue),
             )
-        if work_size is not None:
-            options = replace(options, work_size=int(work_size))
-        if options.flow_preset not in _FLOW_PRESETS:
-            raise ColmaskError(f"unknown flow preset {options.flow_preset!r}")
-        self.options = options
-        matcher_cls = plugins.get("matcher", matcher)
-        # sift takes a detection size; other matchers bring their own defaults
-        self.matcher = (
-            matcher_cls(max_size=options.match_size, max_features=options.match_features)
-            if matcher == "sift" else matcher_cls()
-        )
+        if given.work_size is not None:
+            config = replace(config, work_size=int(given.work_size))
+        if given.soft_calibrated is not None:
+            config = replace(config, soft_calibrated=given.soft_calibrated)
+        if config.flow_preset not in _FLOW_PRESETS:
+            raise ColmaskError(f"unknown flow preset {config.flow_preset!r}")
+        #: the resolved algorithm settings (``options`` are what the user gave)
+        self.config = config
+        matcher_options = {**config.matchers.get(given.matcher, {}), **given.matcher_options}
+        self.matcher = plugins.create("matcher", given.matcher, **matcher_options)
         self.warnings: Counter[str] = Counter()
         self.pairs: Counter[str] = Counter()
         self.comparisons: Counter[str] = Counter()  # stillness comparisons used / rejected
@@ -180,7 +192,7 @@ class GeometrySegmenter(Segmenter):
     # --- the stream ------------------------------------------------------------------------
 
     def segment(self, sequence: ImageSequence) -> Iterator[Segmentation]:
-        o = self.options
+        o = self.config
         width, height = sequence.size
         self._full = (height, width)
         self._scale = min(1.0, o.work_size / max(width, height))
@@ -244,9 +256,9 @@ class GeometrySegmenter(Segmenter):
                 "no overlap, or frames out of temporal order): masks there are propagated "
                 "or border-only"
             )
-        if 2 <= n <= self.options.still_offsets:
+        if 2 <= n <= self.config.still_offsets:
             said.append(
-                f"only {n} images: the stillness test wants {self.options.still_offsets} "
+                f"only {n} images: the stillness test wants {self.config.still_offsets} "
                 "neighbours on each side of a frame, and its masks are weaker with fewer"
             )
         reversals = _reversals(self._drift, self._prompt_options.min_dominant_motion * self._scale)
@@ -264,7 +276,7 @@ class GeometrySegmenter(Segmenter):
         if self.warnings.get("abstained"):
             said.append(
                 f"{self.warnings['abstained']} of {n} images abstained (border-only masks): "
-                f"the scene's motion explains under {self.options.min_scene_explained:.0%} "
+                f"the scene's motion explains under {self.config.min_scene_explained:.0%} "
                 "of their textured pixels (strong parallax, a moving or non-rigid scene, a "
                 "wide baseline); per-image reasons in prompts.json"
             )
@@ -284,7 +296,7 @@ class GeometrySegmenter(Segmenter):
     def _scene_step(self, pair: PairGeometry) -> parallax.Step:
         """The scene's motion to ``pair.other`` in work px: H, plus for a strongly
         non-planar pair the parallax of its scene matches (``parallax``)."""
-        s, o = self._scale, self.options
+        s, o = self._scale, self.config
         H = cues.to_work(pair.H_this_to_other, s, "H")
         if not pair.inlier.any():
             return parallax.Step(H)
@@ -349,7 +361,7 @@ class GeometrySegmenter(Segmenter):
         motion because of the occlusion, and would draw a ghost of the occluder
         beside it.
         """
-        o, po = self.options, self._prompt_options
+        o, po = self.config, self._prompt_options
         n = len(self._sequence)
         scores, scenes, defined, motions = [], [], [], []
         for k in range(max(0, c - o.still_offsets), min(n, c + o.still_offsets + 1)):
@@ -389,7 +401,7 @@ class GeometrySegmenter(Segmenter):
         self.warnings[key] += 1
 
     def _segment_one(self, prompts: ImagePrompts) -> Segmentation:
-        o, po, c = self.options, self._prompt_options, prompts.index
+        o, po, c = self.config, self._prompt_options, prompts.index
         image = self._image(c)
         gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
         epi, explained = [], []

@@ -1,0 +1,1 @@
+"""colmask-example: a minimal third-party colmask plugin (docs/writing-plugins.md)."""
