@@ -1,8 +1,10 @@
 """Hook specifications. Every hook takes a ``register`` callback, as llm's do.
 
 ``register(cls)`` takes a component class (a subclass of the matching base in
-``colmask.interfaces``) whose ``name`` class attribute is the name users type.
-The host (``colmask.plugins``) validates the class and reports name clashes.
+``colmask.interfaces``) whose ``name`` class attribute is the name users type and whose
+``Options`` dataclass declares what it takes (``colmask.interfaces.Component``).
+The host (``colmask.plugins``) validates the class, reports name clashes and builds
+every component through ``plugins.create`` (docs/writing-plugins.md).
 """
 
 from collections.abc import Callable
