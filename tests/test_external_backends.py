@@ -124,6 +124,22 @@ def test_apd_backend_end_to_end_with_stand_in(scene, tmp_path):
     assert (scene.workspace / "apd" / "colmask-done").is_file()
 
 
+def test_mvs_command_configures_apd_through_option_and_records_its_report(scene, tmp_path):
+    from colmask.cli import main
+    from colmask.io.binary import read_json
+
+    fake = stand_in(tmp_path / "bin", "fake_apd.py", "APD")
+    assert main(["mvs", str(scene.workspace), "--masks", str(scene.masks), "--backend",
+                 "apd-mvs", "--option", f"apd_binary={fake}", "--option", "max_sources=1"]) == 0
+    _check_maps(scene)
+    report = read_json(scene.workspace / "mvs_report.json", "report")
+    assert report["backend"] == "apd-mvs" and report["binary"] == str(fake)
+    assert report["images"] == len(scene.names) and report["reused"] is False
+    assert report["masking"]["depths_zeroed"] > 0  # the backend's report(), as filter-depth's
+    pairs = apd_io.read_pairs(scene.workspace / "apd" / "pair.txt")
+    assert all(len(sources) == 1 for sources in pairs.values())  # max_sources reached APD
+
+
 def test_apd_backend_rerun_skips_and_env_var(scene, tmp_path, monkeypatch):
     fake = stand_in(tmp_path / "bin", "fake_apd.py", "APD")
     monkeypatch.setenv("COLMASK_APD_MVS", str(fake))

@@ -27,11 +27,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from colmask.dense.depth_filters import check_same_frame, mask_colmap_maps, read_validity
-from colmask.dense.external.process import resolve_binary, run_binary
+from colmask.dense.depth_filters import check_same_frame, read_validity
+from colmask.dense.external.process import ExternalBackend, resolve_binary, run_binary
 from colmask.errors import ColmaskError
 from colmask.files import write_text
-from colmask.interfaces import MVSBackend, MVSOptions, option
+from colmask.interfaces import MVSOptions, option
 from colmask.io import apd as apd_io
 from colmask.io.depth_maps import depth_map_path, normal_map_path, write_array
 from colmask.io.mask_files import colmap_mask_name
@@ -236,7 +236,7 @@ def convert_apd_outputs(apd: ApdInput, sources: list[Path], workspace: Path) -> 
     return len(apd.names)
 
 
-class ApdMvsBackend(MVSBackend):
+class ApdMvsBackend(ExternalBackend):
     """External APD-MVS; masks apply to its outputs and to fusion only (see module docstring)."""
 
     name = "apd-mvs"
@@ -257,9 +257,7 @@ class ApdMvsBackend(MVSBackend):
         folder = workspace / "apd"
         stereo = workspace / "stereo"
         if (folder / DONE).is_file() and not self.options.overwrite:
-            if masks_dir is not None:
-                mask_colmap_maps(workspace, Path(masks_dir), stereo)
-            return stereo
+            return self.finish(workspace, masks_dir, binary, reused=True)
         if folder.exists():  # start clean so that stale maps cannot leak in
             shutil.rmtree(folder)
         apd = export_apd_input(workspace, folder, self.options.max_sources,
@@ -276,6 +274,4 @@ class ApdMvsBackend(MVSBackend):
         write_text(stereo / "fusion.cfg", "".join(f"{n}\n" for n in apd.names))
         shutil.rmtree(keep, ignore_errors=True)  # the maps live on in stereo/
         write_text(folder / DONE, f"APD-MVS {binary}\n")
-        if masks_dir is not None:
-            mask_colmap_maps(workspace, Path(masks_dir), stereo)
-        return stereo
+        return self.finish(workspace, masks_dir, binary)

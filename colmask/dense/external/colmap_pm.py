@@ -12,10 +12,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from colmask.dense.depth_filters import mask_colmap_maps
+from colmask.dense.external.process import ExternalBackend
 from colmask.errors import ColmaskError
 from colmask.files import write_text
-from colmask.interfaces import MVSBackend, MVSOptions, option
+from colmask.interfaces import MVSOptions, option
 
 
 def require_cuda_pycolmap():
@@ -60,7 +60,7 @@ class ColmapOptions(MVSOptions):
         "object, e.g. {\"filter_min_ncc\": 0.2}")
 
 
-class ColmapPatchMatchBackend(MVSBackend):
+class ColmapPatchMatchBackend(ExternalBackend):
     """pycolmap.patch_match_stereo (CUDA), geometric maps, then colmask's mask filter."""
 
     name = "colmap"
@@ -94,7 +94,4 @@ class ColmapPatchMatchBackend(MVSBackend):
             pycolmap.patch_match_stereo(workspace, workspace_format="COLMAP", options=options)
         except Exception as exc:  # pycolmap raises ValueError/RuntimeError from C++ checks
             raise ColmaskError(f"COLMAP patch_match_stereo failed on {workspace}: {exc}") from exc
-        stereo = workspace / "stereo"
-        if masks_dir is not None:
-            mask_colmap_maps(workspace, Path(masks_dir), stereo)
-        return stereo
+        return self.finish(workspace, masks_dir, Path(pycolmap.__file__))

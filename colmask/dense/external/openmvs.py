@@ -25,13 +25,12 @@ from pathlib import Path, PurePosixPath
 from colmask.dense.depth_filters import (
     check_same_frame,
     image_sizes,
-    mask_colmap_maps,
     read_validity,
 )
-from colmask.dense.external.process import resolve_binary, run_binary
+from colmask.dense.external.process import ExternalBackend, resolve_binary, run_binary
 from colmask.errors import ColmaskError
 from colmask.files import write_text
-from colmask.interfaces import MVSBackend, MVSOptions, option
+from colmask.interfaces import MVSOptions, option
 from colmask.io.depth_maps import depth_map_path, normal_map_path, write_array
 from colmask.io.mask_files import (
     OPENMVS_IGNORE_LABEL,
@@ -117,7 +116,7 @@ def convert_dmaps(folder: Path, workspace: Path, names: list[str]) -> int:
     return len(dmaps)
 
 
-class OpenMVSBackend(MVSBackend):
+class OpenMVSBackend(ExternalBackend):
     """External OpenMVS DensifyPointCloud, masks in matching and on its outputs."""
 
     name = "openmvs"
@@ -156,6 +155,4 @@ class OpenMVSBackend(MVSBackend):
         convert_dmaps(work, workspace, names)
         stereo = workspace / "stereo"
         write_text(stereo / "fusion.cfg", "".join(f"{n}\n" for n in names))
-        if masks_dir is not None:
-            mask_colmap_maps(workspace, Path(masks_dir), stereo)
-        return stereo
+        return self.finish(workspace, masks_dir, densify)

@@ -12,8 +12,36 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from colmask.errors import ColmaskError
+from colmask.interfaces import MVSBackend
 
 TAIL_CHARS = 1500
+
+
+class ExternalBackend(MVSBackend):
+    """An MVS backend that runs an external program and converts its maps into
+    ``workspace/stereo``; :meth:`report` says what its last run did."""
+
+    def __init__(self, options=None, /, **overrides) -> None:
+        super().__init__(options, **overrides)
+        self._report: dict = {}
+
+    def finish(self, workspace: Path, masks_dir: Path | None, binary: Path,
+               reused: bool = False) -> Path:
+        """The masks applied to the converted maps (as ``colmask filter-depth`` does), the
+        run recorded for :meth:`report`; returns ``workspace/stereo``."""
+        from colmask.dense.depth_filters import list_colmap_maps, mask_colmap_maps
+
+        stereo = Path(workspace) / "stereo"
+        masking = None if masks_dir is None else mask_colmap_maps(
+            Path(workspace), Path(masks_dir), stereo)
+        self._report = {
+            "images": len({name for name, _ in list_colmap_maps(stereo)}),
+            "binary": str(binary), "reused": reused, "masking": masking,
+        }
+        return stereo
+
+    def report(self) -> dict:
+        return dict(self._report)
 
 
 def resolve_binary(given: str | os.PathLike | None, env: str, default: str, what: str) -> Path:
