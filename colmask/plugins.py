@@ -14,6 +14,7 @@ import importlib
 import importlib.metadata
 import json
 import os
+import re
 import sys
 import types
 import typing
@@ -197,14 +198,17 @@ def get(kind: str, name: str) -> type[Component]:
     if found is not None:
         return found.cls
     valid = ", ".join(names(kind)) or "none"
-    message = f"unknown {kind.replace('_', ' ')} {name!r}; installed: {valid}"
-    if name in KNOWN_EXTRAS:
-        extra = KNOWN_EXTRAS[name]  # the extra brings the heavy deps, plugins/ the plugin
-        message += (
-            f" (install it with: pip install 'colmask[{extra}]' plugins/colmask-{extra}, "
-            "from a colmask checkout; see docs/plugins.md)"
-        )
-    raise UnknownComponentError(message)
+    raise UnknownComponentError(
+        f"unknown {kind.replace('_', ' ')} {name!r}; installed: {valid}{install_hint(name)}")
+
+
+def install_hint(name: str) -> str:
+    """How to install the plugin that provides ``name``, or ``""``."""
+    if name not in KNOWN_EXTRAS:
+        return ""
+    extra = KNOWN_EXTRAS[name]  # the extra brings the heavy deps, plugins/ the plugin
+    return (f" (install it with: pip install 'colmask[{extra}]' plugins/colmask-{extra}, "
+            "from a colmask checkout; see docs/plugins.md)")
 
 
 # --- options: one creation path for every kind ----------------------------------------------
@@ -239,7 +243,7 @@ def _default(f: dataclasses.Field) -> Any:
 def _type_name(hint: Any) -> str:
     if isinstance(hint, type):
         return hint.__name__
-    return str(hint).replace("typing.", "").replace("pathlib.", "")
+    return re.sub(r"(?:\w+\.)+(\w+)", r"\1", str(hint))  # colmask.x.Options -> Options
 
 
 def options_of(cls: type[Component]) -> list[OptionInfo]:

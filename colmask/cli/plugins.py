@@ -28,13 +28,13 @@ def _table(rows: list[dict], header: list[str]) -> None:
 
 
 def _describe(name: str, as_json: bool) -> int:
-    from colmask.plugins import find, names, options_of
+    from colmask.plugins import find, install_hint, options_of, registry
 
     found = find(name)
     if not found:
-        every = sorted({n for kind in ("segmenter", "matcher", "mvs_backend", "depth_filter")
-                        for n in names(kind)})
-        raise UnknownComponentError(f"no component {name!r}; installed: {', '.join(every)}")
+        every = sorted({n for kind in registry().values() for n in kind})
+        raise UnknownComponentError(
+            f"no component {name!r}; installed: {', '.join(every)}{install_hint(name)}")
     out = []
     for reg in found:
         options = [{"option": o.name, "type": o.type, "default": o.default,
