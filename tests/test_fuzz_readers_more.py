@@ -28,7 +28,7 @@ from colmask.dense.external.apd_mvs import export_apd_input
 from colmask.dense.external.colmap_pm import write_patch_match_config
 from colmask.dense.external.openmvs import OpenMVSBackend
 from colmask.dense.patchmatch.backend import STATE, PatchMatchBackend
-from colmask.dense.patchmatch.estimator import PRESETS
+from colmask.dense.patchmatch.options import PRESETS
 from colmask.errors import ColmaskError
 from colmask.evaluate.sparse import evaluate
 from colmask.files import INCOMPLETE

@@ -17,7 +17,7 @@ from colmask.cli.common import (
 
 
 def add_parser(subparsers) -> None:
-    from colmask.dense.patchmatch.estimator import KERNELS, PRESETS
+    from colmask.dense.patchmatch.options import KERNELS, PRESETS
 
     parser = subparsers.add_parser(
         "mvs",

@@ -31,14 +31,10 @@ from typing import Any
 import numpy as np
 
 from colmask import executors
-from colmask.dense.patchmatch.estimator import (
-    KERNELS,
-    PRESETS,
-    PatchMatchOptions,
-    resolve_kernel,
-)
+from colmask.dense.patchmatch.estimator import resolve_kernel
 from colmask.dense.patchmatch.jobs import Job, Task, busy_cores, cpu_cores, open_jobs
 from colmask.dense.patchmatch.maps import complete
+from colmask.dense.patchmatch.options import KERNELS, PRESETS, PatchMatchOptions
 from colmask.dense.validity import MASK_MARGIN, DenseMasks
 from colmask.dense.views import ViewSelectionOptions, depth_range, rank_sources, require_points
 from colmask.dense.workspace import Workspace, read_workspace

@@ -36,10 +36,7 @@ from colmask.dense.patchmatch.kernels import native
 from colmask.dense.patchmatch.kernels.base import CostKernel
 from colmask.dense.patchmatch.kernels.native import NativeKernel
 from colmask.dense.patchmatch.kernels.torch import TorchKernel
-
-# PRESETS is re-exported for the files that still import it from here (colmask/cli/mvs.py,
-# backend.py, tests/test_fuzz_readers_more.py) until their owners import it from options
-from colmask.dense.patchmatch.options import KERNELS, PRESETS, PatchMatchOptions  # noqa: F401
+from colmask.dense.patchmatch.options import KERNELS, PatchMatchOptions
 
 #: the kernel classes by PatchMatchOptions.kernel (as resolve_kernel resolves it)
 KERNEL_CLASSES: dict[str, type[CostKernel]] = {"native": NativeKernel, "torch": TorchKernel}
