@@ -13,9 +13,9 @@ Each C entry point takes one argument struct, mirrored here as a ``ctypes.Struct
 whose struct sizes differ from these is refused.
 
 The library is compiled with the system C compiler (``$CC``, else ``cc``) into
-``$COLMASK_CACHE`` (default ``~/.cache/colmask``), once per source text, compiler,
-flags and CPU, written to a temporary file and renamed into place, so job processes
-that build it at once never load half a file. No Python or torch headers are needed.
+``$COLMASK_CACHE`` (default ``~/.cache/colmask``), once per source text (``SOURCES``),
+compiler, flags, CPU and ``ABI``, written to a temporary file and renamed into place, so
+job processes that build it at once never load half a file. No Python or torch headers are needed.
 """
 
 from __future__ import annotations
@@ -39,7 +39,8 @@ from colmask.dense.patchmatch.frames import Reference
 from colmask.dense.patchmatch.kernels.base import CostKernel, WindowStats
 from colmask.errors import ColmaskError
 
-SOURCE = Path(__file__).with_name("ncc.c")
+SOURCE = Path(__file__).with_name("ncc.c")  # compiled; it includes the rest of SOURCES
+SOURCES = (SOURCE, SOURCE.with_name("ncc_window.c"))
 FLAGS = ("-O3", "-shared", "-fPIC", "-fno-math-errno")
 # this CPU's instruction set (AVX2 gathers on x86-64) first; the portable build where a
 # compiler does not take -march=native
@@ -88,7 +89,7 @@ def build() -> Path:
     """The compiled library's path, building it if this source, compiler, flags and CPU have
     none; with ``-march=native`` where the compiler takes it."""
     cc = _compiler()
-    text = SOURCE.read_bytes()
+    text = b"\0".join(path.read_bytes() for path in SOURCES)
     errors = []
     for arch in ARCH_FLAGS:
         flags = [*FLAGS, *arch]
@@ -172,8 +173,8 @@ def _load() -> ctypes.CDLL | NativeUnavailable:
         path = build()
     except NativeUnavailable as exc:
         return exc
-    except OSError as exc:  # ncc.c itself unreadable: a broken installation
-        return NativeUnavailable(f"cannot read {SOURCE}: {exc}")
+    except OSError as exc:  # a source file unreadable: a broken installation
+        return NativeUnavailable(f"cannot read {exc.filename or SOURCE}: {exc}")
     try:
         lib = ctypes.CDLL(str(path))
     except OSError as exc:
