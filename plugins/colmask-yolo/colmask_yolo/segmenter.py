@@ -75,7 +75,7 @@ class YoloBoxSegmenter(Segmenter):
         o = self.options
         checkpoint, classes, conf = o.checkpoint, o.classes, o.conf
         iou, max_det, imgsz = o.iou, o.max_det, o.imgsz
-        device, = o.device
+        device = o.device
         if checkpoint is None:
             raise ColmaskError(
                 "yolo-box needs local weights: --checkpoint PATH.pt (e.g. a YOLOv8s "
