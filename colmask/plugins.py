@@ -154,6 +154,9 @@ def _collect() -> dict[str, dict[str, Registered]]:
                 name = getattr(cls, "name", None)
                 if not isinstance(name, str) or not name:
                     raise TypeError(f"plugin {_plugin!r}: {cls.__name__} has no name")
+                if not dataclasses.is_dataclass(cls.Options):
+                    raise TypeError(f"plugin {_plugin!r}: {cls.__name__}.Options is not a "
+                                    "dataclass (docs/writing-plugins.md)")
                 existing = registry[_kind].get(name)
                 if existing is not None:
                     warnings.warn(

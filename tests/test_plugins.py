@@ -271,3 +271,24 @@ def test_fuse_option_sets_a_fusion_option_and_names_a_bad_one(tmp_path, capsys):
     assert main(["fuse", str(tmp_path), "-o", str(tmp_path / "c.ply"),
                  "--option", "num_source=3"]) == 2
     assert "fuse does not take option(s) num_source; it takes:" in capsys.readouterr().err
+
+
+def test_a_component_whose_options_are_no_dataclass_is_refused_naming_the_plugin():
+    class Loose(FakeSegmenter):
+        name = "loose"
+        Options = dict
+
+    class LoosePlugin:
+        @hookimpl
+        def register_segmenters(self, register):
+            register(Loose)
+
+    pm = plugins.get_plugin_manager()
+    plugin = LoosePlugin()
+    pm.register(plugin, name="loose-plugin")
+    try:
+        plugins.invalidate()
+        with pytest.warns(plugins.PluginWarning, match="loose-plugin.*Options is not a dataclass"):
+            assert "loose" not in plugins.registry()["segmenter"]
+    finally:
+        pm.unregister(plugin)
