@@ -17,7 +17,7 @@ one table: the ``tune`` split is what the segmenter's settings were chosen on, t
 - real-background composites (``mask_data.composite``: a hook rig and a date plate drawn
   onto DAVIS frames, the object counted as occluder), of the split of their DAVIS sequence.
 
-Real data comes from ``COLMASK_DATA`` (else ``../shared/data``); a set that is not there
+Real data comes from ``COLMASK_DATA``; a set that is not there
 is left out with a note. The rest of this docstring is the original Table 2 run:
 
 For every synthetic sequence (rendered once into ``--data``, seed 0) and every
@@ -299,7 +299,7 @@ def main() -> None:
     parser.add_argument("--speed-frames", type=int, default=8)
     parser.add_argument("--json", type=Path, help="also write every number here")
     parser.add_argument("--no-davis", dest="davis", action="store_false",
-                        help="skip ../shared/data/davis (real footage, moving objects)")
+                        help="skip $COLMASK_DATA/davis (real footage, moving objects)")
     parser.add_argument("--figures", type=Path, help="write prompt figures here and stop")
     parser.add_argument("--suite", choices=("tune", "held-out", "all"),
                         help="run the wider evaluation set (one split, or both) and stop")
@@ -316,8 +316,11 @@ def main() -> None:
         for name, index in (("crane-easy", 30), ("crane-hard", 30)):
             figure(dataset(args.data, name) / "images", index,
                    args.figures / f"prompts_{name.replace('-', '_')}.png")
-        soapbox = Path(__file__).resolve().parents[2] / "shared/data/davis/soapbox/images"
-        if soapbox.is_dir():
+        import mask_data
+
+        root = mask_data.data_root()
+        soapbox = root / "davis" / "soapbox" / "images" if root else None
+        if soapbox is not None and soapbox.is_dir():
             figure(soapbox, 40, args.figures / "prompts_davis_soapbox.png")
         return
     results: dict = {}
@@ -333,8 +336,10 @@ def main() -> None:
                   f"{o['mRecall']:.3f} mPrec {o['mPrecision']:.3f} | prompts {r['prompts']}"
                   f" raw fg {r['raw_foreground_ratio']:.3f} accepted {r['accepted_masks']}/"
                   f"{r['images']} | {r['s_per_image']:.2f} s/img", flush=True)
-    shared = Path(__file__).resolve().parents[2] / "shared" / "data" / "davis"
-    for folder in sorted(shared.glob("*")) if args.davis else []:
+    import mask_data
+
+    root = mask_data.data_root()
+    for folder in sorted((root / "davis").glob("*")) if args.davis and root else []:
         d = davis(folder)
         results[f"davis / {folder.name}"] = d
         print(f"davis {folder.name:13s} paper  mIoU {d['mIoU']:.3f} mRecall {d['mRecall']:.3f} "

@@ -1,4 +1,4 @@
-"""Dense stage on real photographs, without ground truth: ``../shared/data/sceaux``.
+"""Dense stage on real photographs, without ground truth: ``$COLMASK_DATA/sceaux``.
 
     python benchmarks/bench_real_dense.py -o /tmp/sceaux --size 1000 --mvs-preset fast
 
@@ -39,7 +39,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "sceaux" / "images"
+#: the sceaux photos in the real data folder ($COLMASK_DATA); --data names another folder
+DATA = Path(os.environ.get("COLMASK_DATA", ".")) / "sceaux" / "images"
 
 #: Motorcycle's calib.txt (Middlebury 2014, full resolution, px and mm), and the scale of the
 #: quarter-resolution pair in scikit-image

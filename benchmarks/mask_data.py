@@ -11,7 +11,7 @@
   data folder, :func:`data_root` finds that folder, :func:`photo_sets` lists the real
   photo sets without any occluder (false-positive checks).
 
-The data folder (``COLMASK_DATA``, else ``../shared/data``) holds ``davis/<seq>/images``
+The data folder (``COLMASK_DATA``) holds ``davis/<seq>/images``
 and ``gt/`` (DAVIS polarity: 255 = object), ``sceaux/images`` and
 ``extra/<name>/images`` with a ``SOURCE.txt`` each (repository, path, licence).
 """
@@ -51,7 +51,7 @@ COLOR_NOISE = 4.0
 # -- where the data lives ---------------------------------------------------------------------
 
 def data_root() -> Path | None:
-    """The data folder: ``$COLMASK_DATA``, else ``<repo>/../shared/data`` if it exists, else None.
+    """The data folder, ``$COLMASK_DATA``; None when it is not set.
 
     A ``COLMASK_DATA`` that is not a folder is an error, not a silent fallback.
     """
@@ -61,8 +61,7 @@ def data_root() -> Path | None:
         if not root.is_dir():
             raise ColmaskError(f"COLMASK_DATA={env} is not a folder")
         return root
-    shared = Path(__file__).resolve().parents[2] / "shared" / "data"
-    return shared if shared.is_dir() else None
+    return None
 
 
 def photo_sets(root: str | os.PathLike) -> dict[str, Path]:
@@ -368,7 +367,7 @@ def main(argv=None) -> None:
         return
     root = data_root()
     if root is None:
-        raise SystemExit("no data folder: set COLMASK_DATA or provide ../shared/data")
+        raise SystemExit("no data folder: set COLMASK_DATA (docs/masks.md, \"The evaluation set\")")
     kinds = [k for k in args.kinds.split(",") if k]
     for kind in kinds:
         if kind not in KINDS:

@@ -11,7 +11,6 @@ import pytest
 os.environ.setdefault("COLMASK_PROGRESS", "0")
 sys._called_from_test = True  # third-party plugins stay out of tests (colmask.plugins)
 
-SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 
 
 @pytest.fixture(scope="session")
@@ -24,11 +23,13 @@ def crane_small(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
-    """The small real image sets: ``$COLMASK_DATA``, else ``../shared/data``; tests that
-    need them skip without them."""
-    root = Path(os.environ["COLMASK_DATA"]) if os.environ.get("COLMASK_DATA") else SHARED_DATA
+    """The small real image sets, in the folder ``$COLMASK_DATA`` names; tests that need
+    them skip, saying so, without it."""
+    if not os.environ.get("COLMASK_DATA"):
+        pytest.skip("real data not available: set COLMASK_DATA to the data folder")
+    root = Path(os.environ["COLMASK_DATA"])
     if not root.is_dir():
-        pytest.skip(f"real data folder {root} not available (set COLMASK_DATA)")
+        pytest.skip(f"real data folder {root} not available (COLMASK_DATA)")
     return root
 
 
