@@ -87,7 +87,7 @@ def run_case(images: Path, gt: Path, ignore: Path | None, calibrated: bool):
 
 def fit(rows) -> dict[bool, list[float]]:
     """Occluder share per score knot, inside and outside the mask (monotone, by pooling)."""
-    from colmask.masks.segmenters.geometry.segmenter import SOFT_KNOTS
+    from colmask.masks.segmenters.geometry.soft import SOFT_KNOTS
 
     score, inside, truth = (np.concatenate(c) for c in zip(*rows, strict=True))
     knots = np.asarray(SOFT_KNOTS)
@@ -135,7 +135,7 @@ def main() -> None:
         for name, images, gt, ignore in cases(args.data, "tune"):
             rows.append(run_case(images, gt, ignore, calibrated=False))
             print(f"{name}: {len(rows[-1][0])} pixels", flush=True)
-        from colmask.masks.segmenters.geometry.segmenter import SOFT_KNOTS
+        from colmask.masks.segmenters.geometry.soft import SOFT_KNOTS
 
         table = fit(rows)
         print(f"SOFT_KNOTS = {SOFT_KNOTS}\nSOFT_TABLE = {{\n    True: {tuple(table[True])},"

@@ -37,11 +37,11 @@ from colmask.errors import ColmaskError
 from colmask.io import apd as apd_io
 from colmask.io import openmvs as openmvs_io
 from colmask.io.binary import read_json
+from colmask.io.colmap_model import read_model
 from colmask.io.depth_maps import read_array, write_array
 from colmask.io.mask_files import read_mask, write_mask
 from colmask.io.ply import read_points, write_ply
 from colmask.sparse.database import filter_matches, remove_masked_keypoints
-from colmask.io.colmap_model import read_model
 from colmask.sparse.two_view_graph import diagnose
 
 FUZZ = settings(

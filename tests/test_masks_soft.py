@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from colmask.masks.generate import SOFT, generate
-from colmask.masks.segmenters.geometry.segmenter import SOFT_KNOTS, SOFT_TABLE, soft_probability
+from colmask.masks.segmenters.geometry.soft import SOFT_KNOTS, SOFT_TABLE, soft_probability
 
 
 @pytest.fixture(scope="module")

@@ -225,3 +225,22 @@ def stillness_map(
     scene[~inside] = 0.0
     return score.astype(np.float32), inside, scene.astype(np.float32)
 
+
+def robust_top(
+    maps: list[np.ndarray], defined: list[np.ndarray], share: float = 0.5
+) -> np.ndarray:
+    """Per pixel, over the maps defined there: the mean of the upper ``share`` after the largest.
+
+    A still occluder scores in most comparisons, whatever lies behind it; a single
+    high score is more often an artefact of one frame (its overlay, its edge).
+    Pixels defined in no map score 0.
+    """
+    stack = np.where(np.stack(defined), np.stack(maps), -1.0)
+    stack = -np.sort(-stack, axis=0)  # descending; undefined (-1) last
+    count = (stack >= 0).sum(0)
+    start = (count >= 3).astype(np.int64)  # drop the largest when there are three or more
+    take = np.maximum(1, np.ceil((count - start) * share - 1e-9).astype(np.int64))
+    csum = np.concatenate([np.zeros((1, *stack.shape[1:])), np.cumsum(np.maximum(stack, 0), 0)])
+    rows = np.indices(count.shape)
+    total = csum[start + take, rows[0], rows[1]] - csum[start, rows[0], rows[1]]
+    return np.where(count > 0, total / take, 0.0).astype(np.float32)

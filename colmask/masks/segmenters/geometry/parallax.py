@@ -93,3 +93,19 @@ def median_motion(where: np.ndarray, size: tuple[int, int]) -> float:
     else:
         moved = where[pts[:, 1].astype(int), pts[:, 0].astype(int)].astype(np.float64)
     return float(np.median(np.linalg.norm(moved - pts, axis=1)))
+
+
+def centre_motion(H: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """[2] px: where H moves the frame's centre."""
+    centre = np.float64([[[size[0] / 2, size[1] / 2]]])
+    return (cv2.perspectiveTransform(centre, H) - centre)[0, 0]
+
+
+def reversals(drift: list[np.ndarray], floor: float) -> float | None:
+    """Share of consecutive steps, both moving at least ``floor`` px, whose motion turns
+    by more than 90 degrees: about 0 for video, about half for shuffled frames."""
+    moving = [d for d in drift if np.hypot(*d) >= floor]
+    if len(moving) < 5:
+        return None
+    turns = [float(a @ b) < 0 for a, b in zip(moving, moving[1:], strict=False)]
+    return sum(turns) / len(turns)

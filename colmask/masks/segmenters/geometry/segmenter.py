@@ -43,7 +43,7 @@ from colmask import plugins
 from colmask.errors import ColmaskError
 from colmask.images import ImageSequence
 from colmask.interfaces import Segmentation, Segmenter, option
-from colmask.masks.segmenters.geometry import cues, parallax, regions
+from colmask.masks.segmenters.geometry import cues, parallax, regions, soft
 from colmask.masks.segmenters.geometry.prompts import PRESETS as PROMPT_PRESETS
 from colmask.masks.segmenters.geometry.prompts import (
     ImagePrompts,
@@ -106,19 +106,10 @@ class GeometryOptions:
     support: bool = True  # keep only regions holding enough sparse outliers (the grid's test)
     support_radius: float = 1.0  # x grid cell: an outlier this close counts for a region
     propagate: bool = True  # frames without geometry take the nearest mask
-    #: --soft: the anomaly score mapped to the chance of an occluder (SOFT_TABLE); False =
+    #: --soft: the anomaly score mapped to the chance of an occluder (soft.SOFT_TABLE); False =
     #: the raw score, which benchmarks/bench_soft.py --fit calibrates
     soft_calibrated: bool = True
 
-
-#: P(occluder | blurred anomaly score, inside the final mask or not), per score knot,
-#: linear between knots: fitted on the tuning split (crane-easy, crane-hard,
-#: crane-traffic seed 0 and DAVIS soapbox; ``python benchmarks/bench_soft.py --fit``)
-SOFT_KNOTS = (0.0, 0.06, 0.12, 0.2, 0.35, 0.5, 0.7, 1.0)
-SOFT_TABLE = {
-    True: (0.658, 0.658, 0.658, 0.658, 0.658, 0.677, 0.779, 0.917),  # inside the mask
-    False: (0.009, 0.045, 0.083, 0.123, 0.171, 0.223, 0.223, 0.35),  # outside
-}
 
 _FLOW_PRESETS = {
     "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
@@ -261,7 +252,8 @@ class GeometrySegmenter(Segmenter):
                 f"only {n} images: the stillness test wants {self.config.still_offsets} "
                 "neighbours on each side of a frame, and its masks are weaker with fewer"
             )
-        reversals = _reversals(self._drift, self._prompt_options.min_dominant_motion * self._scale)
+        floor = self._prompt_options.min_dominant_motion * self._scale
+        reversals = parallax.reversals(self._drift, floor)
         if reversals is not None and reversals > 1 / 3:
             said.append(
                 f"the camera's motion reverses at {reversals:.0%} of the frames: are the "
@@ -289,7 +281,7 @@ class GeometrySegmenter(Segmenter):
                 step = self._scene_step(pair)
                 self._steps[(prompts.index, pair.other)] = step
                 if pair.other == prompts.index + 1:
-                    self._drift.append(_centre_motion(step.H, self._work))
+                    self._drift.append(parallax.centre_motion(step.H, self._work))
         for key in prompts.info.get("warnings", []):
             self.warnings[key.split(": ")[-1]] += 1
 
@@ -394,7 +386,7 @@ class GeometrySegmenter(Segmenter):
             for j, where in enumerate(motions):
                 behind = cues.warp_to(hidden, where, self._work, nearest=True) > 0
                 defined[j] = defined[j] & ~behind
-        return [_robust_top(scores, defined, o.still_top), _robust_top(scenes, defined)]
+        return [cues.robust_top(scores, defined, o.still_top), cues.robust_top(scenes, defined)]
 
     def _warn(self, result: Segmentation, key: str) -> None:
         result.info.setdefault("warnings", []).append(key)
@@ -490,7 +482,7 @@ class GeometrySegmenter(Segmenter):
         score = np.clip(anomaly, 0.0, 1.0)
         score[self._border(c) | scene] = 0.0
         if o.soft_calibrated:
-            score = soft_probability(score, mask)
+            score = soft.soft_probability(score, mask)
         result.probability = cv2.resize(score.astype(np.float32), self._full[::-1],
                                         interpolation=cv2.INTER_LINEAR)
         result.info["raw_candidate_ratio"] = round(float(candidate.mean()), 5)
@@ -501,53 +493,10 @@ class GeometrySegmenter(Segmenter):
                 "still_comparisons": dict(self.comparisons)}
 
 
-def soft_probability(score: np.ndarray, inside: np.ndarray) -> np.ndarray:
-    """The chance of an occluder per pixel from its anomaly score [0, 1] and whether the
-    final mask holds it (SOFT_TABLE); [H x W] float32."""
-    return np.where(inside, np.interp(score, SOFT_KNOTS, SOFT_TABLE[True]),
-                    np.interp(score, SOFT_KNOTS, SOFT_TABLE[False])).astype(np.float32)
-
-
-def _robust_top(
-    maps: list[np.ndarray], defined: list[np.ndarray], share: float = 0.5
-) -> np.ndarray:
-    """Per pixel, over the maps defined there: the mean of the upper ``share`` after the largest.
-
-    A still occluder scores in most comparisons, whatever lies behind it; a single
-    high score is more often an artefact of one frame (its overlay, its edge).
-    Pixels defined in no map score 0.
-    """
-    stack = np.where(np.stack(defined), np.stack(maps), -1.0)
-    stack = -np.sort(-stack, axis=0)  # descending; undefined (-1) last
-    count = (stack >= 0).sum(0)
-    start = (count >= 3).astype(np.int64)  # drop the largest when there are three or more
-    take = np.maximum(1, np.ceil((count - start) * share - 1e-9).astype(np.int64))
-    csum = np.concatenate([np.zeros((1, *stack.shape[1:])), np.cumsum(np.maximum(stack, 0), 0)])
-    rows = np.indices(count.shape)
-    total = csum[start + take, rows[0], rows[1]] - csum[start, rows[0], rows[1]]
-    return np.where(count > 0, total / take, 0.0).astype(np.float32)
-
-
 def _chain(iterable, sentinel):
     """``iterable`` followed by one ``sentinel`` (marks the end of the stream)."""
     yield from iterable
     yield sentinel
-
-
-def _centre_motion(H: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """[2] px: where H moves the frame's centre."""
-    centre = np.float64([[[size[0] / 2, size[1] / 2]]])
-    return (cv2.perspectiveTransform(centre, H) - centre)[0, 0]
-
-
-def _reversals(drift: list[np.ndarray], floor: float) -> float | None:
-    """Share of consecutive steps, both moving at least ``floor`` px, whose motion turns
-    by more than 90 degrees: about 0 for video, about half for shuffled frames."""
-    moving = [d for d in drift if np.hypot(*d) >= floor]
-    if len(moving) < 5:
-        return None
-    turns = [float(a @ b) < 0 for a, b in zip(moving, moving[1:], strict=False)]
-    return sum(turns) / len(turns)
 
 
 def pair_status(prompts: ImagePrompts, other: int) -> str:
