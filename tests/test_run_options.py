@@ -42,6 +42,9 @@ def images(tmp_path) -> Path:
     (["--mask-margin", "-1"], "--mask-margin"),
     (["--segmenter", "folder"], "--masks-from"),
     (["--device", "cuda", "--segmenter", "geometry"], "--mvs-device"),
+    (["--mvs-option", "num_iteration=3"], "num_iteration"),
+    (["--mvs-option", "num_iterations"], "--mvs-option takes KEY=VALUE"),
+    (["--backend", "apd-mvs", "--mvs-option", "gpu_index=first"], "gpu_index"),
 ])
 def test_a_bad_option_fails_before_any_work(images, tmp_path, capsys, flags, named):
     work = tmp_path / "work"
@@ -119,3 +122,19 @@ def test_device_goes_to_a_segmenter_that_runs_a_model(images):
     finally:
         pm.unregister(name="test-model-plugin")
         plugins.invalidate()
+
+
+def test_mvs_option_reaches_the_backend_and_is_recorded_with_the_depth_stage(images):
+    """--mvs-option is the backend's own option: recorded with the depth stage only when
+    given (a run without it keeps the record older versions wrote)."""
+    from colmask.pipeline.state import stage_options
+
+    args = build_parser().parse_args(["run", str(images), "-o", "w", "--segmenter", "none",
+                                      "--mvs-option", "seed=2"])
+    options = run_options(args)
+    assert options.backend_options == {"seed": 2}
+    check_options(images, options)  # the backend declares it
+    depth = stage_options(options, images, "depth")
+    assert depth["backend_options"] == {"seed": 2}
+    assert "backend_options" not in stage_options(RunOptions(segmenter="none"), images, "depth")
+    assert "backend_options" not in stage_options(options, images, "sfm")

@@ -75,14 +75,14 @@ def add_json(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", type=Path, help="also write the metrics to this JSON file")
 
 
-def parse_options(pairs: list[str]) -> dict[str, object]:
+def parse_options(pairs: list[str], flag: str = "--option") -> dict[str, object]:
     """``["k=v", ...]`` -> dict; values that look like numbers or booleans are converted
     (``colmask.plugins.create`` then converts each to the type its option declares)."""
     options: dict[str, object] = {}
     for pair in pairs:
         key, sep, value = pair.partition("=")
         if not sep or not key:
-            raise ColmaskError(f"--option takes KEY=VALUE, got {pair!r}")
+            raise ColmaskError(f"{flag} takes KEY=VALUE, got {pair!r}")
         options[key.replace("-", "_")] = _convert(value)
     return options
 
@@ -99,9 +99,9 @@ def _convert(value: str) -> object:
     return value
 
 
-def add_options(parser: argparse.ArgumentParser, what: str) -> None:
-    """``--option KEY=VALUE``, repeatable: any option ``what`` declares."""
+def add_options(parser: argparse.ArgumentParser, what: str, flag: str = "--option") -> None:
+    """``--option KEY=VALUE`` (or ``flag``), repeatable: any option ``what`` declares."""
     parser.add_argument(
-        "--option", action="append", default=[], metavar="KEY=VALUE",
+        flag, action="append", default=[], metavar="KEY=VALUE",
         help=f"any option of {what}, repeatable (`colmask plugins NAME` lists them)",
     )

@@ -6,7 +6,13 @@ import argparse
 from pathlib import Path
 
 from colmask.cli.batch import add_scheduler
-from colmask.cli.common import add_dynamic, add_mask_margin, add_output
+from colmask.cli.common import (
+    add_dynamic,
+    add_mask_margin,
+    add_options,
+    add_output,
+    parse_options,
+)
 from colmask.cli.masks import add_segmenter_args, segmenter_options
 
 
@@ -22,6 +28,7 @@ def add_run_args(parser: argparse.ArgumentParser) -> None:
         help="cpu, cuda or cuda:N, for the MVS backend (default: cpu; --device is the "
         "segmenter's)",
     )
+    add_options(parser, "the MVS backend (--backend)", flag="--mvs-option")
     parser.add_argument("--camera-model", help="COLMAP camera model, e.g. PINHOLE")
     parser.add_argument("--camera-params", help="known intrinsics, e.g. fx,fy,cx,cy")
     add_mask_margin(parser)
@@ -63,7 +70,9 @@ def run_options(args: argparse.Namespace, **overrides):
     settings = dict(
         segmenter=args.segmenter, segmenter_options=segmenter_options(args),
         mask_preset=args.preset, sfm_preset=args.sfm_preset, mvs_preset=args.mvs_preset,
-        backend=args.backend, device=args.mvs_device, camera_model=args.camera_model,
+        backend=args.backend, device=args.mvs_device,
+        backend_options=parse_options(args.mvs_option, "--mvs-option") or None,
+        camera_model=args.camera_model,
         camera_params=args.camera_params, mask_margin=args.mask_margin,
         fuse_dynamic=args.fuse_dynamic, fuse_average=args.fuse_average,
     )

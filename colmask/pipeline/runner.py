@@ -106,7 +106,8 @@ def check_options(images: str | Path, options: RunOptions) -> None:
     if options.mask_margin is not None and options.mask_margin < 0:
         raise ColmaskError(f"--mask-margin needs 0 or more px, got {options.mask_margin}")
     dense.make_backend(options.backend, preset=options.mvs_preset, device=options.device,
-                       mask_margin=options.mask_margin, scheduler=options.scheduler)
+                       mask_margin=options.mask_margin, scheduler=options.scheduler,
+                       options=options.backend_options)
 
 
 def _plan(work: Path, images: Path, options: RunOptions, state: dict) -> list[str]:
@@ -255,7 +256,7 @@ def _run_locked(images: Path, work: Path, options: RunOptions, overwrite: bool) 
                 dense.run(
                     workspace, dense_masks, backend=options.backend, preset=options.mvs_preset,
                     device=options.device, mask_margin=options.mask_margin,
-                    scheduler=options.scheduler,
+                    scheduler=options.scheduler, options=options.backend_options,
                 )
             done("depth")
     with timer("fusion"):

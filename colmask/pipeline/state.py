@@ -25,6 +25,8 @@ class RunOptions:
     sfm_preset: str = "paper"  # COLMAP settings, Table A1
     mvs_preset: str = "paper"  # PatchMatch settings, Table A1 (`fast` for quick runs)
     backend: str = "patchmatch"  # MVS backend
+    #: the backend's own options (--mvs-option KEY=VALUE; `colmask plugins NAME` lists them)
+    backend_options: dict[str, Any] | None = None
     device: str = "cpu"  # cpu, cuda or cuda:N, for the MVS backend (--mvs-device)
     sparse_masks: bool = True  # feature + correspondence filtering in SfM (section 3.3)
     dense_masks: bool = True  # masked cost, anchors and fusion in MVS (section 3.4)
@@ -47,7 +49,7 @@ STAGES = ("masks", "sfm", "depth", "fusion")
 STAGE_OPTIONS = {
     "masks": ("segmenter", "segmenter_options", "mask_preset"),
     "sfm": ("sfm_preset", "camera_model", "camera_params", "sparse_masks"),
-    "depth": ("backend", "mvs_preset", "dense_masks", "mask_margin"),
+    "depth": ("backend", "backend_options", "mvs_preset", "dense_masks", "mask_margin"),
     "fusion": ("fuse_dynamic", "fuse_average"),
 }
 #: stages whose outputs take hours on a real sequence: other options are refused, not redone
@@ -58,7 +60,8 @@ FLAGS = {
     "segmenter_options": "--masks-from/--device/--checkpoint/--option",
     "mask_preset": "--preset", "sfm_preset": "--sfm-preset", "camera_model": "--camera-model",
     "camera_params": "--camera-params", "sparse_masks": "--no-sparse-masks",
-    "backend": "--backend", "mvs_preset": "--mvs-preset", "dense_masks": "--no-dense-masks",
+    "backend": "--backend", "backend_options": "--mvs-option", "mvs_preset": "--mvs-preset",
+    "dense_masks": "--no-dense-masks",
     "mask_margin": "--mask-margin", "fuse_dynamic": "--dynamic/--no-dynamic",
     "fuse_average": "--average", "device": "--mvs-device", "refine_masks": "--refine-masks",
     "scheduler": "--scheduler",
@@ -122,6 +125,8 @@ def stage_options(options: RunOptions, images: Path, stage: str) -> dict[str, An
             for k, v in (options.segmenter_options or {}).items()
             if v is not None and k not in SPEED_ONLY
         }
+    if "backend_options" in own and not own["backend_options"]:  # recorded only when given:
+        del own["backend_options"]  # older records hold no such key and stay valid
     if stage in ("masks", "sfm"):
         own["images"] = str(images.resolve())
     if stage == "sfm" and options.refine_masks:  # recorded only when on: older records hold
