@@ -37,13 +37,13 @@ DEFAULT_PLUGINS = (
     "colmask.dense.external",
 )
 
-#: names that installable plugins provide, with the extra that installs them
-KNOWN_EXTRAS = {
-    "geometry-sam2": "sam2",
-    "manual-sam2": "sam2",
-    "yolo-box-ultralytics": "yolo",  # the core yolo-box runs .pt weights through it
-    "text-prompt": "text",
-    "lightglue": "lightglue",
+#: names that the plugin packages in a colmask checkout's plugins/ provide, with the package
+PLUGIN_PACKAGES = {
+    "geometry-sam2": "colmask-sam2",
+    "manual-sam2": "colmask-sam2",
+    "yolo-box-ultralytics": "colmask-yolo",  # the core yolo-box runs .pt weights through it
+    "text-prompt": "colmask-text",
+    "lightglue": "colmask-lightglue",
 }
 
 HOOKS = {
@@ -207,11 +207,10 @@ def get(kind: str, name: str) -> type[Component]:
 
 def install_hint(name: str) -> str:
     """How to install the plugin that provides ``name``, or ``""``."""
-    if name not in KNOWN_EXTRAS:
+    if name not in PLUGIN_PACKAGES:
         return ""
-    extra = KNOWN_EXTRAS[name]  # the extra brings the heavy deps, plugins/ the plugin
-    return (f" (install it with: pip install 'colmask[{extra}]' plugins/colmask-{extra}, "
-            "from a colmask checkout; see docs/plugins.md)")
+    return (f" (install it with: pip install ./plugins/{PLUGIN_PACKAGES[name]}, from a colmask "
+            "checkout; see docs/plugins.md)")
 
 
 # --- options: one creation path for every kind ----------------------------------------------

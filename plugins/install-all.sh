@@ -23,8 +23,8 @@ if [ -n "$torch_pins" ]; then
 fi
 # sam2 1.1.0 is an sdist whose build would otherwise pull its own CUDA torch
 SAM2_BUILD_CUDA=0 "${pip[@]}" --no-build-isolation "sam2==1.1.0"
-# the core with every extra: the plugins' heavy dependencies (pyproject.toml)
-"${pip[@]}" -e "$root[dev,sam2,yolo,text,lightglue]"
+# the core with its test tools, then each plugin with the dependencies it declares
+"${pip[@]}" -e "$root[dev]"
 for plugin in colmask-sam2 colmask-lightglue colmask-yolo colmask-text; do
     "${pip[@]}" -e "$here/$plugin"
 done

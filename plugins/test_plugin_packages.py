@@ -2,7 +2,7 @@
 
 Each plugin folder must be an installable package whose ``colmask`` entry point
 names an existing module, and the components it defines must be exactly the
-ones ``colmask.plugins.KNOWN_EXTRAS`` sends users to it for.
+ones ``colmask.plugins.PLUGIN_PACKAGES`` sends users to it for.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from colmask.plugins import KNOWN_EXTRAS
+from colmask.plugins import PLUGIN_PACKAGES
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -44,8 +44,8 @@ def _component_names(package: Path) -> set[str]:
     return names
 
 
-def test_every_known_extra_has_its_plugin_folder():
-    assert {p.name for p in PLUGINS} == {f"colmask-{e}" for e in set(KNOWN_EXTRAS.values())}
+def test_every_known_plugin_has_its_plugin_folder():
+    assert {p.name for p in PLUGINS} == set(PLUGIN_PACKAGES.values())
 
 
 @pytest.mark.parametrize("folder", PLUGINS, ids=lambda p: p.name)
@@ -62,15 +62,15 @@ def test_plugin_package_metadata(folder):
     assert "hookimpl" in module.read_text() and "from colmask import hookimpl" in module.read_text()
     assert (folder / "README.md").is_file() and list((folder / "tests").glob("test_*.py"))
 
-    extra = folder.name.removeprefix("colmask-")
-    expected = {name for name, e in KNOWN_EXTRAS.items() if e == extra}
+    expected = {name for name, package in PLUGIN_PACKAGES.items() if package == folder.name}
     package = folder / target.split(".")[0]
     assert _component_names(package) == expected
+    # the package brings its heavy dependencies; the core has no extra for it (one way)
+    assert [d for d in project["dependencies"] if d != "colmask"], f"{folder.name} needs nothing"
     core_extras = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"][
         "optional-dependencies"
     ]
-    assert core_extras[extra], f"colmask[{extra}] installs nothing"
-    assert not any(d.startswith("colmask-") for d in core_extras[extra])  # not on PyPI
+    assert folder.name.removeprefix("colmask-") not in core_extras
 
 
 def test_example_package_metadata():
@@ -81,7 +81,7 @@ def test_example_package_metadata():
     assert (EXAMPLE / (target.replace(".", "/") + ".py")).is_file()
     assert _component_names(EXAMPLE / "colmask_example") == {
         "example-brightness", "example-max-depth"}
-    assert not set(KNOWN_EXTRAS) & {"example-brightness", "example-max-depth"}
+    assert not set(PLUGIN_PACKAGES) & {"example-brightness", "example-max-depth"}
 
 
 def test_install_script_parses():

@@ -161,12 +161,12 @@ def test_plan_grid_ablation_on_a_prompt_segmenter():
         (f"{name} grid", {"grid": True}), (f"{name} no grid", {"grid": False})]
 
 
-def test_unknown_segmenter_lists_installed_and_the_extra():
+def test_unknown_segmenter_lists_installed_and_the_plugin_package():
     with pytest.raises(UnknownComponentError) as err:
         compare.plan(["none", "text-prompt"], RunOptions())
     message = str(err.value)
     assert "'text-prompt'" in message and "none" in message and "folder" in message
-    assert "colmask[text]" in message
+    assert "pip install ./plugins/colmask-text" in message
 
 
 def test_gt_needs_a_gt_folder(tmp_path):
@@ -620,7 +620,7 @@ def test_cli_unknown_segmenter_exits_2_with_one_line(tmp_path, images, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1
     installed = err[0].split("installed: ")[1]
-    assert "folder" in installed and "none" in installed and "colmask[text]" in err[0]
+    assert "folder" in installed and "none" in installed and "plugins/colmask-text" in err[0]
     assert not (tmp_path / "r").exists()  # refused before anything was written
 
 

@@ -73,10 +73,10 @@ def test_register_and_unregister_a_fake_plugin():
     assert "fake-everything" not in plugins.names("segmenter")
 
 
-def test_unknown_name_lists_valid_names_and_extras():
+def test_unknown_name_lists_valid_names_and_the_plugin_package():
     with pytest.raises(UnknownComponentError, match="installed: .*folder.*none"):
         plugins.get("segmenter", "nope")
-    with pytest.raises(UnknownComponentError, match=r"pip install 'colmask\[sam2\]'"):
+    with pytest.raises(UnknownComponentError, match=r"pip install \./plugins/colmask-sam2,"):
         plugins.get("segmenter", "geometry-sam2")
 
 

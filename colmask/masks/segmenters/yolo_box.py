@@ -365,7 +365,7 @@ def _ultralytics(path: Path, **options) -> Segmenter:
     except UnknownComponentError:
         raise ColmaskError(
             f"{path.name}: .pt weights run on Ultralytics, which is not installed: pip install "
-            "'colmask[yolo]' plugins/colmask-yolo (or pass Darknet .weights or an .onnx export)"
+            "./plugins/colmask-yolo (or pass Darknet .weights or an .onnx export)"
         ) from None
     try:
         return plugins.create("segmenter", ULTRALYTICS, checkpoint=path, **options)

@@ -132,7 +132,7 @@ def build(
         raise ImportError(
             f"SAM2 is not installed ({exc}); install it with: "
             "SAM2_BUILD_CUDA=0 pip install --no-build-isolation sam2==1.1.0 "
-            "and pip install plugins/colmask-sam2 (extra: colmask[sam2])"
+            "and pip install ./plugins/colmask-sam2"
         ) from exc
     builder = build_sam2_video_predictor if video else build_sam2
     # build on the CPU without weights, then load strictly for a readable mismatch error

@@ -47,8 +47,8 @@ def import_transformers():
         import transformers
     except ImportError as exc:
         raise ImportError(
-            f"text-prompt needs transformers ({exc}): pip install 'colmask[text]' "
-            "and pip install plugins/colmask-text"
+            f"text-prompt needs transformers ({exc}): pip install ./plugins/colmask-text "
+            "(it brings transformers)"
         ) from exc
     return transformers
 

@@ -46,8 +46,8 @@ def import_ultralytics():
         from ultralytics import YOLO
     except ImportError as exc:
         raise ImportError(
-            f"yolo-box needs Ultralytics ({exc}): pip install 'colmask[yolo]' "
-            "and pip install plugins/colmask-yolo"
+            f"yolo-box needs Ultralytics ({exc}): pip install ./plugins/colmask-yolo "
+            "(it brings Ultralytics)"
         ) from exc
     return YOLO
 
