@@ -7,6 +7,7 @@ import contextlib
 import io
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -29,10 +30,13 @@ SQUARE = (slice(10, 26), slice(20, 36))  # rows, columns of the saturated patch
 def site(tmp_path_factory) -> Path:
     """The package pip-installed (no dependencies, no index) into a folder of its own."""
     target = tmp_path_factory.mktemp("site")
+    # built from a copy: setuptools writes build/ and *.egg-info beside the sources
+    source = tmp_path_factory.mktemp("source") / EXAMPLE.name
+    shutil.copytree(EXAMPLE, source, ignore=shutil.ignore_patterns("build", "*.egg-info"))
     subprocess.run(
         [sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--no-index",
          "--no-build-isolation", "--disable-pip-version-check", "--target", str(target),
-         str(EXAMPLE)],
+         str(source)],
         check=True, capture_output=True, text=True,
     )
     assert list(target.glob("colmask_example-0.1.0.dist-info"))
