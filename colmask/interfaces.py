@@ -105,6 +105,11 @@ class Segmenter(Component):
 
     #: clean-up applied to this segmenter's raw masks (Table A2 has per-baseline values)
     postprocess: ClassVar[PostprocessOptions] = PostprocessOptions()
+    #: frames on each side whose images a frame's mask depends on (0: each image alone);
+    #: None = the whole sequence, which ``colmask masks --scheduler`` then runs as one task.
+    #: With an int, ``segment`` may get a window of a longer sequence: core frames plus
+    #: ``halo`` read-only neighbours each side (colmask.masks.windows; docs/writing-plugins.md)
+    halo: int | None = None
 
     @abstractmethod
     def segment(self, sequence: ImageSequence) -> Iterator[Segmentation]: ...

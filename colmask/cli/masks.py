@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from colmask.cli.batch import add_scheduler
 from colmask.cli.common import add_options, add_output, parse_options
 from colmask.errors import ColmaskError
 from colmask.io.mask_files import FORMATS
@@ -67,14 +68,22 @@ def add_parser(subparsers) -> None:
         "--border-threshold", type=int, default=10,
         help="border pixels have max(R,G,B) <= this in every frame (default: 10, Table A1)",
     )
+    add_scheduler(parser, what="the masks, in windows of frames,")
+    parser.add_argument(
+        "--window", type=int, metavar="N",
+        help="with --scheduler: core frames per task (default: about 4 tasks per worker, "
+        "at least 4 x the segmenter's halo; docs/scale-out.md)",
+    )
     parser.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    from colmask.executors import resolve
     from colmask.files import output_lock
     from colmask.io.exports import export, get_format, preflight
     from colmask.masks.generate import generate
 
+    resolve(args.scheduler)  # a bad --scheduler, or no Dask: one line before any work
     get_format(args.format)  # an unknown format is refused before any work
     native = args.format in FORMATS  # the mask stage's own namings
     export_out = None
@@ -94,7 +103,7 @@ def run(args: argparse.Namespace) -> int:
             segmenter_options=segmenter_options(args), preset=args.preset,
             fmt=args.format if native else "colmap",
             overwrite=args.overwrite, border_threshold=args.border_threshold,
-            soft=args.soft,
+            soft=args.soft, scheduler=args.scheduler, window=args.window,
         )
     print(out)
     if export_out is not None:

@@ -222,7 +222,7 @@ def _run_locked(images: Path, work: Path, options: RunOptions, overwrite: bool) 
                 mask_stage.generate(
                     images, masks_dir, segmenter=options.segmenter,
                     segmenter_options=options.segmenter_options, preset=options.mask_preset,
-                    overwrite=True,
+                    overwrite=True, scheduler=options.scheduler,
                 )
             done("masks")
     with timer("sfm"):

@@ -18,6 +18,7 @@ class NoneSegmenter(Segmenter):
     """No occluders: the final masks hold only the common border."""
 
     name = "none"
+    halo = 0  # each image on its own
     description = "no occluder masks; border-only validity maps"
 
     def segment(self, sequence: ImageSequence) -> Iterator[Segmentation]:
@@ -33,6 +34,7 @@ class FolderSegmenter(Segmenter):
     """
 
     name = "folder"
+    halo = 0  # each image on its own
     description = "masks from an existing folder (--masks-from DIR, COLMAP naming, 0 = invalid)"
 
     @dataclass(frozen=True, kw_only=True)

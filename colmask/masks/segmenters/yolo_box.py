@@ -194,6 +194,7 @@ class YoloBoxSegmenter(Segmenter):
     """Detector boxes -> filled occluder masks (Darknet/ONNX in the core, .pt via Ultralytics)."""
 
     name = "yolo-box"
+    halo = 0  # each image on its own
     description = ("detector boxes filled as occluders: Darknet .weights+.cfg or .onnx "
                    "(core), .pt (plugins/colmask-yolo); local weights")
     postprocess = POSTPROCESS_PRESETS["yolo-box"]

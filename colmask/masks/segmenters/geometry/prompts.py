@@ -349,22 +349,27 @@ def aggregate(
 def sequence_prompts(
     sequence: ImageSequence, matcher: Matcher, options: PromptOptions
 ) -> Iterator[ImagePrompts]:
-    """Prompts of every image of ``sequence``, yielded in sequence order.
+    """Prompts of every image of ``sequence``, yielded in sequence order, indexed in the
+    whole sequence when ``sequence`` is a window of it (``start``, ``total``).
 
     Each pair is matched once and serves both its images; images are read once
     and kept only while a pending pair needs them.
     """
-    n = len(sequence)
+    # a window of a longer sequence (colmask.masks.windows) is indexed as the whole one: the
+    # pairs, their random seeds and prompts.json's indices are the sequence's, not the window's
+    start = getattr(sequence, "start", 0)
+    end = start + len(sequence)
     options = scaled(options, sequence.sizes[0][0])
-    pairs = temporal_pairs(n, options)
+    pairs = [p for p in temporal_pairs(getattr(sequence, "total", end), options)
+             if start <= p[0] and p[1] < end]
     images: dict[int, np.ndarray] = {}
     done: dict[tuple[int, int], PairAnalysis] = {}
-    for i in range(n):
+    for i in range(start, end):
         for pair in pairs:
             if i in pair and pair not in done:
                 for k in pair:
                     if k not in images:
-                        images[k] = sequence.read(k)
+                        images[k] = sequence.read(k - start)
                 seed_pair(pair)  # FLANN's randomised trees: the matches, too, per pair
                 done[pair] = analyse_pair(pair, matcher.match(images[pair[0]], images[pair[1]]),
                                           options)

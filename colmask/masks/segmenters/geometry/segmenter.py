@@ -30,7 +30,6 @@ screening are the caller's (``colmask.masks.generate``). Every fallback is count
 
 from __future__ import annotations
 
-import warnings
 from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
@@ -52,10 +51,7 @@ from colmask.masks.segmenters.geometry.prompts import (
     scaled,
     sequence_prompts,
 )
-
-
-class GeometryWarning(UserWarning):
-    """The sequence defeated the segmenter in a way the user should hear about."""
+from colmask.masks.segmenters.geometry.sequence import GeometryWarning, SequenceReport  # noqa: F401
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -129,7 +125,7 @@ PRESETS: dict[str, GeometryOptions] = {
 }
 
 
-class GeometrySegmenter(Segmenter):
+class GeometrySegmenter(SequenceReport, Segmenter):
     """Weight-free occluder masks from multi-view geometric anomalies (the default)."""
 
     name = "geometry"
@@ -179,18 +175,20 @@ class GeometrySegmenter(Segmenter):
         self.pairs: Counter[str] = Counter()
         self.comparisons: Counter[str] = Counter()  # stillness comparisons used / rejected
         self._drift: list[np.ndarray] = []  # the scene's motion at the centre, step by step
+        self._windowed = False
 
     # --- the stream ------------------------------------------------------------------------
 
     def segment(self, sequence: ImageSequence) -> Iterator[Segmentation]:
         o = self.config
-        width, height = sequence.size
-        self._full = (height, width)
-        self._scale = min(1.0, o.work_size / max(width, height))
-        self._work = (max(1, round(width * self._scale)), max(1, round(height * self._scale)))
+        self._sizes(sequence)
         self._flow = cues.FlowField(_FLOW_PRESETS[o.flow_preset])
-        self._prompt_options = scaled(o.prompts, width)
         self._sequence = sequence
+        # a window of a longer sequence (colmask.masks.windows): frames are indexed in the
+        # whole sequence; only the core's are segmented and counted, the halo is read only
+        self._start = getattr(sequence, "start", 0)
+        self._core = getattr(sequence, "core", range(self._start, self._start + len(sequence)))
+        self._windowed = hasattr(sequence, "core")
         self._images: dict[int, np.ndarray] = {}  # working-size RGB frames
         self._borders: dict[int, np.ndarray] = {}
         self._steps: dict[tuple[int, int], parallax.Step] = {}  # scene motion a -> b = a +- 1
@@ -208,6 +206,9 @@ class GeometrySegmenter(Segmenter):
             # frame c is ready once every step H up to c + lag is known (or the stream ended)
             while pending and (prompts is None or prompts.index >= pending[0].index + lag - 1):
                 current = pending.pop(0)
+                if current.index not in self._core:
+                    self._forget(current.index - lag)
+                    continue  # a halo frame: its geometry serves the core's, no mask
                 result = self._segment_one(current)
                 if result.info.get("geometry") is False and o.propagate:
                     if last is None:
@@ -223,66 +224,40 @@ class GeometrySegmenter(Segmenter):
                     yield early
                 waiting = []
                 yield result
-                for k in [k for k in self._images if k < current.index - lag]:
-                    del self._images[k]
-                    self._borders.pop(k, None)
-                for key in [key for key in self._steps if max(key) < current.index - lag]:
-                    del self._steps[key]
+                self._forget(current.index - lag)
         for early in waiting:  # no frame had geometry: empty occluders (border-only)
             self._warn(early, "no_mask_found")
             yield early
-        for message in self._sequence_warnings(len(sequence)):
-            warnings.warn(f"geometry segmenter: {message}", GeometryWarning, stacklevel=2)
+        if not self._windowed:  # a window's caller warns from the merged reports
+            self._warn_sequence(len(sequence))
 
-    def _sequence_warnings(self, n: int) -> list[str]:
-        """One line for each way the whole sequence defeated the segmenter (bad input)."""
-        said = []
-        total = sum(self.pairs.values())
-        failed = total - self.pairs.get("ok", 0)
-        if n < 2:
-            said.append("one image: no neighbour to compare, the mask is border-only")
-        elif total and failed > total / 2:
-            said.append(
-                f"{failed} of {total} neighbouring frame pairs do not match (featureless, "
-                "no overlap, or frames out of temporal order): masks there are propagated "
-                "or border-only"
-            )
-        if 2 <= n <= self.config.still_offsets:
-            said.append(
-                f"only {n} images: the stillness test wants {self.config.still_offsets} "
-                "neighbours on each side of a frame, and its masks are weaker with fewer"
-            )
-        floor = self._prompt_options.min_dominant_motion * self._scale
-        reversals = parallax.reversals(self._drift, floor)
-        if reversals is not None and reversals > 1 / 3:
-            said.append(
-                f"the camera's motion reverses at {reversals:.0%} of the frames: are the "
-                "images in temporal order? (names are sorted; a shuffled sequence defeats "
-                "the temporal tests)"
-            )
-        if self.comparisons.get("static") and not self.comparisons.get("used"):
-            said.append(
-                "the camera barely moves between frames: an occluder that rides with it "
-                "cannot be told from the scene, and none was masked for stillness"
-            )
-        if self.warnings.get("abstained"):
-            said.append(
-                f"{self.warnings['abstained']} of {n} images abstained (border-only masks): "
-                f"the scene's motion explains under {self.config.min_scene_explained:.0%} "
-                "of their textured pixels (strong parallax, a moving or non-rigid scene, a "
-                "wide baseline); per-image reasons in prompts.json"
-            )
-        return said
+    def _sizes(self, sequence: ImageSequence) -> None:
+        width, height = sequence.size
+        self._full = (height, width)
+        self._scale = min(1.0, self.config.work_size / max(width, height))
+        self._work = (max(1, round(width * self._scale)), max(1, round(height * self._scale)))
+        self._prompt_options = scaled(self.config.prompts, width)
+
+    def _forget(self, before: int) -> None:
+        """Drop the cached frames and steps that no frame from ``before + lag`` on needs."""
+        for k in [k for k in self._images if k < before]:
+            del self._images[k]
+            self._borders.pop(k, None)
+        for key in [key for key in self._steps if max(key) < before]:
+            del self._steps[key]
 
     def _record(self, prompts: ImagePrompts) -> None:
+        # a window counts its core frames only: each pair and frame once over the windows
+        counted = prompts.index in self._core
         for pair in prompts.pairs:
-            self.pairs[pair_status(prompts, pair.other)] += pair.other > prompts.index
+            if counted:
+                self.pairs[pair_status(prompts, pair.other)] += pair.other > prompts.index
             if pair.ok and pair.H_this_to_other is not None:
                 step = self._scene_step(pair)
                 self._steps[(prompts.index, pair.other)] = step
-                if pair.other == prompts.index + 1:
+                if counted and pair.other == prompts.index + 1:
                     self._drift.append(parallax.centre_motion(step.H, self._work))
-        for key in prompts.info.get("warnings", []):
+        for key in prompts.info.get("warnings", []) if counted else []:
             self.warnings[key.split(": ")[-1]] += 1
 
     def _scene_step(self, pair: PairGeometry) -> parallax.Step:
@@ -310,7 +285,7 @@ class GeometrySegmenter(Segmenter):
 
     def _image(self, k: int) -> np.ndarray:
         if k not in self._images:
-            image = self._sequence.read(k)
+            image = self._sequence.read(k - self._start)
             if (image.shape[1], image.shape[0]) != self._work:
                 image = cv2.resize(image, self._work, interpolation=cv2.INTER_AREA)
             self._images[k] = image
@@ -354,9 +329,9 @@ class GeometrySegmenter(Segmenter):
         beside it.
         """
         o, po = self.config, self._prompt_options
-        n = len(self._sequence)
+        first, end = self._start, self._start + len(self._sequence)
         scores, scenes, defined, motions = [], [], [], []
-        for k in range(max(0, c - o.still_offsets), min(n, c + o.still_offsets + 1)):
+        for k in range(max(first, c - o.still_offsets), min(end, c + o.still_offsets + 1)):
             where = None if k == c else self._scene(c, k)
             if where is None:
                 continue
@@ -435,7 +410,7 @@ class GeometrySegmenter(Segmenter):
         if explained:
             info["scene_explained"] = round(max(explained), 4)
         info["warnings"] = list(prompts.info.get("warnings", []))
-        result = Segmentation(c, np.zeros(self._full, bool), prompts.points,
+        result = Segmentation(c - self._start, np.zeros(self._full, bool), prompts.points,
                               {**prompts.to_json(), **info})
         if unfit:
             # the motion model does not describe this image: no evidence it gives is sound
@@ -488,9 +463,20 @@ class GeometrySegmenter(Segmenter):
         result.info["raw_candidate_ratio"] = round(float(candidate.mean()), 5)
         return result
 
+    @property
+    def halo(self) -> int:
+        """Frames either side whose images and pairs a frame's mask depends on: the flow
+        cue's pairs (``prompts.window``) and, with the stillness cue, ``still_offsets``
+        (the scene's motion is composed from the adjacent pairs in between)."""
+        o = self.config
+        return max(o.prompts.window - 1, o.still_offsets if o.stationary_cue else 0, 1)
+
     def report(self) -> dict[str, Any]:
-        return {"warnings": dict(self.warnings), "pairs": dict(self.pairs),
-                "still_comparisons": dict(self.comparisons)}
+        report = {"warnings": dict(self.warnings), "pairs": dict(self.pairs),
+                  "still_comparisons": dict(self.comparisons)}
+        if self._windowed:  # the core's camera motion, for merge_reports' reversal test
+            report["drift"] = [d.tolist() for d in self._drift]
+        return report
 
 
 def _chain(iterable, sentinel):
