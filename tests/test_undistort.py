@@ -118,3 +118,22 @@ def test_cli(workspace):
          "--masks", str(workspace / "masks"), "--model", str(workspace / "nope")],
         capture_output=True, text=True)
     assert run.returncode == 2 and "colmask: error: model not found" in run.stderr
+
+
+def test_the_map_kept_across_images_is_each_camera_pairs_own():
+    """With ``maps`` kept across calls, every mask comes out as without it, also when two
+    cameras alternate (a cached map of one camera must never serve the other)."""
+    rng = np.random.default_rng(1)
+    cameras = []
+    for k in (-0.08, 0.05):
+        distorted = pycolmap.Camera.create_from_model_name(1, "SIMPLE_RADIAL", 300.0, 160, 120)
+        distorted.params = [300.0, 80.0, 60.0, k]
+        undistorted = pycolmap.Camera.create_from_model_name(1, "PINHOLE", 300.0, 150, 112)
+        cameras.append((distorted, undistorted))
+    maps: dict = {}
+    for i in range(6):
+        valid = rng.random((120, 160)) > 0.3
+        distorted, undistorted = cameras[i % 2]
+        assert np.array_equal(undistort_mask(valid, distorted, undistorted, maps),
+                              undistort_mask(valid, distorted, undistorted))
+    assert len(maps) == 2

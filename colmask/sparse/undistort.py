@@ -38,16 +38,29 @@ def undistortion_map(distorted: pycolmap.Camera, undistorted: pycolmap.Camera) -
     return source.reshape(undistorted.height, undistorted.width, 2).astype(np.float32)
 
 
+def _camera_key(camera: pycolmap.Camera) -> tuple:
+    return (camera.model.name, camera.width, camera.height, tuple(camera.params))
+
+
 def undistort_mask(valid: np.ndarray, distorted: pycolmap.Camera,
-                   undistorted: pycolmap.Camera) -> np.ndarray:
-    """[H x W] bool validity map in the distorted frame -> [H' x W'] bool in the undistorted one."""
+                   undistorted: pycolmap.Camera, maps: dict | None = None) -> np.ndarray:
+    """[H x W] bool validity map in the distorted frame -> [H' x W'] bool in the undistorted one.
+
+    ``maps``: a dict kept across calls, holding each camera pair's undistortion map: the map
+    costs about twice the warp, and a sequence's images share one or a few cameras.
+    """
     if valid.shape != (distorted.height, distorted.width):
         raise ColmaskError(
             f"mask is {valid.shape[1]}x{valid.shape[0]} but its camera is "
             f"{distorted.width}x{distorted.height}"
         )
-    coords = undistortion_map(distorted, undistorted)
-    coords = np.nan_to_num(coords, nan=-10.0)  # unprojectable -> outside -> invalid
+    key = (_camera_key(distorted), _camera_key(undistorted))
+    coords = None if maps is None else maps.get(key)
+    if coords is None:
+        coords = undistortion_map(distorted, undistorted)
+        coords = np.nan_to_num(coords, nan=-10.0)  # unprojectable -> outside -> invalid
+        if maps is not None:
+            maps[key] = coords
     warped = cv2.remap(np.where(valid, 255, 0).astype(np.uint8), coords[..., 0], coords[..., 1],
                        cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
     return warped == 255
@@ -81,6 +94,7 @@ def undistort_masks(
     paths = find_masks(masks, names)
     out = prepare_output(out, overwrite=overwrite, inputs=[masks])
     invalid_fraction = []
+    maps: dict = {}  # one undistortion map per camera pair
     for name, path in progress(list(zip(names, paths, strict=True)), desc="undistorting masks"):
         src_image = source.find_image_with_name(name)
         if src_image is None:
@@ -88,7 +102,7 @@ def undistort_masks(
         distorted = source.cameras[src_image.camera_id]
         undistorted = target.cameras[target.find_image_with_name(name).camera_id]
         valid = undistort_mask(read_mask(path, (distorted.width, distorted.height)),
-                               distorted, undistorted)
+                               distorted, undistorted, maps)
         write_mask(out / colmap_mask_name(name), valid)
         invalid_fraction.append(1.0 - float(valid.mean()))
     write_json(out.parent / "undistort_masks_report.json", {
