@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import shutil
 from pathlib import Path
 
 import pytest
@@ -107,3 +108,29 @@ def test_cli_bad_scheduler_is_one_line_before_any_work(crane_small, tmp_path, ca
     err = capsys.readouterr().err.strip()
     assert err.startswith("colmask: error:") and "local:N" in err and "\n" not in err
     assert not out.exists()
+
+
+@needs_dask
+def test_a_mask_propagated_across_a_window_border(crane_small, tmp_path):
+    # frames 6 and 7 featureless: no pair of theirs matches, so a run over the whole sequence
+    # gives them frame 5's mask. Frame 6 starts the second window of 6: that window must be
+    # redone with the first, not give them frame 8's mask
+    import cv2
+    import numpy as np
+
+    images = tmp_path / "images"
+    shutil.copytree(crane_small / "images", images)
+    frames = sorted(images.iterdir())
+    flat = np.full_like(cv2.imread(str(frames[6])), 128)
+    for k in (6, 7):
+        assert cv2.imwrite(str(frames[k]), flat)
+    local = generate(images, tmp_path / "local")
+    records = _json(local, PROMPTS)["images"]
+    assert [r["geometry"] for r in records[5:9]] == [True, False, False, True]
+    assert "mask_propagated" in records[6]["warnings"]
+    out = generate(images, tmp_path / "dask", scheduler="local:2", window=6)
+    report = _json(out, REPORT)
+    assert report["merged_windows"] == 1 and report["tasks"] == 3
+    assert _files(out) == _files(local)
+    assert _json(out, PROMPTS) == _json(local, PROMPTS)
+    assert report["warnings"] == _json(local, REPORT)["warnings"]

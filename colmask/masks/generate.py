@@ -195,29 +195,25 @@ def _windowed(seg, sequence: ImageSequence, out: Path, scheduler: str, window: i
     and ``written`` in sequence order; returns the merged segmenter report and the
     masks_report.json entries of the tasks."""
     halo = seg.halo
+    reruns = 0
     with executors.make_executor(scheduler, 1) as pool:
         if halo is None:  # the segmenter needs the whole sequence: one task
             parts, size = [sequence], len(sequence)
         else:
             size = windows.window_size(len(sequence), executors.workers(pool), halo, window)
             parts = windows.plan(sequence, halo, size)
-        futures = {pool.submit(_run_window, part, job): k for k, part in enumerate(parts)}
-        answers: list[dict[str, Any] | None] = [None] * len(parts)
-        try:
-            for done in progress(as_completed(futures), desc=f"masks ({job['segmenter']})",
-                                 total=len(futures)):
-                try:
-                    answers[futures[done]] = done.result()
-                except Exception as exc:
-                    if executors.lost_worker(exc):
-                        raise ColmaskError(
-                            f"Dask workers of {scheduler} died running one mask task as often "
-                            "as distributed.scheduler.allowed-failures allows (out of "
-                            "memory?); rerun to start the mask stage again") from exc
-                    raise
-        finally:
-            for future in futures:
-                future.cancel()
+        answers = _run_tasks(pool, parts, job, scheduler)
+        while halo is not None:
+            # a window whose masks depend on state from beyond its halo (a mask propagated
+            # over frames without geometry) is redone together with its neighbour
+            i = windows.regroup(parts, [a["report"].get("_window") for a in answers])
+            if i is None:
+                break
+            merged = windows.window(sequence, range(parts[i].core.start, parts[i + 1].core.stop),
+                                    halo)
+            parts[i:i + 2], answers[i:i + 2] = [merged], _run_tasks(pool, [merged], job,
+                                                                     scheduler)
+            reruns += 1
     for answer in answers:
         per_image.extend(answer["records"])
         verdicts.update(answer["verdicts"])
@@ -230,18 +226,45 @@ def _windowed(seg, sequence: ImageSequence, out: Path, scheduler: str, window: i
         "tasks": len(parts),
         "window": size,
         "halo": halo,
+        "merged_windows": reruns,
         "task_seconds": [answer["seconds"] for answer in answers],
     }
 
 
+def _run_tasks(pool, parts: list[ImageSequence], job: dict[str, Any],
+               scheduler: str) -> list[dict[str, Any]]:
+    """:func:`_run_window` of every part on ``pool``: the answers in ``parts``' order."""
+    futures = {pool.submit(_run_window, part, job): k for k, part in enumerate(parts)}
+    answers: list[dict[str, Any]] = [{}] * len(parts)
+    try:
+        for done in progress(as_completed(futures), desc=f"masks ({job['segmenter']})",
+                             total=len(futures)):
+            try:
+                answers[futures[done]] = done.result()
+            except Exception as exc:
+                if executors.lost_worker(exc):
+                    raise ColmaskError(
+                        f"Dask workers of {scheduler} died running one mask task as often "
+                        "as distributed.scheduler.allowed-failures allows (out of "
+                        "memory?); rerun to start the mask stage again") from exc
+                raise
+    finally:
+        for future in futures:
+            future.cancel()
+    return answers
+
+
 def _summed(reports: list[dict[str, Any]]) -> dict[str, Any]:
     """Window reports added up: numbers summed, nested dicts merged key by key, lists
-    concatenated, anything else the first window's (one report: itself)."""
+    concatenated, anything else the first window's; keys starting with ``_`` (a window's
+    own state) dropped. One report (one task on the whole sequence) is itself."""
     if len(reports) == 1:
         return reports[0]
     merged: dict[str, Any] = {}
     for report in reports:
         for key, value in report.items():
+            if key.startswith("_"):  # a window's own state, for the stage
+                continue
             if key not in merged:
                 merged[key] = value
             elif isinstance(value, bool):

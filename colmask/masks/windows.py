@@ -7,7 +7,9 @@ whose images and pairs the core's masks depend on. A :class:`SequenceWindow` is 
 else) that also says where it sits in the whole sequence: ``start``, ``core`` and
 ``total``, all in whole-sequence indices. A segmenter that depends on absolute indices
 (the ``geometry`` segmenter seeds OpenCV's random generator per frame pair) uses them, so
-that a window's core masks are those of one run over the whole sequence.
+that a window's core masks are those of one run over the whole sequence; where a mask
+depends on state from beyond the halo, the segmenter says so in its report and
+:func:`regroup` names the windows to redo as one.
 """
 
 from __future__ import annotations
@@ -50,12 +52,30 @@ def plan(sequence: ImageSequence, halo: int, size: int) -> list[SequenceWindow]:
     """``sequence`` cut into windows of ``size`` consecutive core frames (the last may be
     shorter), each with ``halo`` neighbours each side where the sequence has them."""
     n = len(sequence)
-    windows = []
-    for first in range(0, n, size):
-        core = range(first, min(n, first + size))
-        lo, hi = max(0, first - halo), min(n, core.stop + halo)
-        windows.append(SequenceWindow(
-            sequence.root, sequence.names[lo:hi], sequence.sizes[lo:hi],
-            start=lo, core=core, total=n,
-        ))
-    return windows
+    return [window(sequence, range(first, min(n, first + size)), halo)
+            for first in range(0, n, size)]
+
+
+def window(sequence: ImageSequence, core: range, halo: int) -> SequenceWindow:
+    """The window of ``sequence`` whose core is ``core``, with ``halo`` frames each side
+    where the sequence has them."""
+    n = len(sequence)
+    lo, hi = max(0, core.start - halo), min(n, core.stop + halo)
+    return SequenceWindow(sequence.root, sequence.names[lo:hi], sequence.sizes[lo:hi],
+                          start=lo, core=core, total=n)
+
+
+def regroup(parts: list[SequenceWindow], states: list[dict | None]) -> int | None:
+    """Which window to merge with the next one so that state carried along the sequence
+    reaches it, or None: window ``i + 1`` whose segmenter said its first core frames took a
+    mask from before its core (``leading``), or the first window when it had no mask to give
+    its own (not ``anchored``: a run over the whole sequence gives them the first later one).
+    ``states``: each window's report's ``_window`` entry (None: it carries nothing)."""
+    for i, state in enumerate(states):
+        if state is None:
+            continue
+        if i > 0 and state.get("leading"):
+            return i - 1
+        if i == 0 and len(parts) > 1 and not state.get("anchored", True):
+            return 0
+    return None

@@ -198,6 +198,7 @@ class GeometrySegmenter(SequenceReport, Segmenter):
         pending: list[ImagePrompts] = []
         waiting: list[Segmentation] = []  # frames before the first usable mask
         last: np.ndarray | None = None
+        self._leading = None  # in a window: did its first core frame lack geometry?
         stream = sequence_prompts(sequence, self.matcher, o.prompts)
         for prompts in _chain(stream, None):
             if prompts is not None:
@@ -210,6 +211,8 @@ class GeometrySegmenter(SequenceReport, Segmenter):
                     self._forget(current.index - lag)
                     continue  # a halo frame: its geometry serves the core's, no mask
                 result = self._segment_one(current)
+                if self._leading is None:
+                    self._leading = result.info.get("geometry") is False and o.propagate
                 if result.info.get("geometry") is False and o.propagate:
                     if last is None:
                         waiting.append(result)
@@ -228,6 +231,7 @@ class GeometrySegmenter(SequenceReport, Segmenter):
         for early in waiting:  # no frame had geometry: empty occluders (border-only)
             self._warn(early, "no_mask_found")
             yield early
+        self._anchored = last is not None
         if not self._windowed:  # a window's caller warns from the merged reports
             self._warn_sequence(len(sequence))
 
@@ -474,8 +478,13 @@ class GeometrySegmenter(SequenceReport, Segmenter):
     def report(self) -> dict[str, Any]:
         report = {"warnings": dict(self.warnings), "pairs": dict(self.pairs),
                   "still_comparisons": dict(self.comparisons)}
-        if self._windowed:  # the core's camera motion, for merge_reports' reversal test
-            report["drift"] = [d.tolist() for d in self._drift]
+        if self._windowed:  # what the caller merges windows with (colmask.masks.windows)
+            report["_window"] = {
+                "drift": [d.tolist() for d in self._drift],  # for the reversal test
+                # the core's first masks are propagated from before it / it has a mask that
+                # its frames without geometry may take: mask propagation's reach
+                "leading": bool(self._leading), "anchored": self._anchored,
+            }
         return report
 
 

@@ -87,7 +87,7 @@ class SequenceReport:
             self.warnings.update(part["warnings"])
             self.pairs.update(part["pairs"])
             self.comparisons.update(part["still_comparisons"])
-            self._drift += [np.asarray(d) for d in part["drift"]]
+            self._drift += [np.asarray(d) for d in part["_window"]["drift"]]
         self._windowed = False
         self._warn_sequence(len(sequence))
         return self.report()
