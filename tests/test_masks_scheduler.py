@@ -134,3 +134,13 @@ def test_a_mask_propagated_across_a_window_border(crane_small, tmp_path):
     assert _files(out) == _files(local)
     assert _json(out, PROMPTS) == _json(local, PROMPTS)
     assert report["warnings"] == _json(local, REPORT)["warnings"]
+
+
+def test_cli_window_without_scheduler_is_refused(crane_small, tmp_path, capsys, monkeypatch):
+    monkeypatch.delenv("COLMASK_SCHEDULER", raising=False)
+    out = tmp_path / "masks"
+    assert main(["masks", str(crane_small / "images"), "-o", str(out), "--window", "4"]) == 2
+    assert "--window" in capsys.readouterr().err and not out.exists()
+    with pytest.raises(ColmaskError, match="at least 1 frame"):
+        generate(crane_small / "images", out, scheduler="local:1", window=0)
+    assert not out.exists()

@@ -83,7 +83,9 @@ def run(args: argparse.Namespace) -> int:
     from colmask.io.exports import export, get_format, preflight
     from colmask.masks.generate import generate
 
-    resolve(args.scheduler)  # a bad --scheduler, or no Dask: one line before any work
+    # a bad --scheduler, or no Dask: one line before any work
+    if resolve(args.scheduler) is None and args.window is not None:
+        raise ColmaskError("--window is the frames per task of --scheduler; give both")
     get_format(args.format)  # an unknown format is refused before any work
     native = args.format in FORMATS  # the mask stage's own namings
     export_out = None

@@ -99,6 +99,8 @@ def generate(
     :func:`colmask.masks.windows.window_size`) run as tasks there; a segmenter whose
     ``halo`` is None runs as one task. The masks are those of a run without it.
     """
+    if window is not None:
+        windows.window_size(1, 1, 0, window)  # a window under 1 frame: before any work
     scheduler = executors.resolve(scheduler)  # a bad address or no Dask: before any work
     timer = StageTimer()
     sequence = list_images(images)
