@@ -60,7 +60,7 @@ def add_parser(subparsers) -> None:
         help="after a first SfM, free the masked pixels its points show to be scene "
         "(colmask refine-masks), and run SfM again when that changed the masks",
     )
-    add_scheduler(parser, what="the depth maps")
+    add_scheduler(parser, what="the masks and depth maps")
     parser.set_defaults(func=run)
 
 

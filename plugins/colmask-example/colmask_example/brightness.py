@@ -15,6 +15,7 @@ class BrightnessSegmenter(Segmenter):
     """Occluder = every pixel whose brightest channel reaches ``threshold``."""
 
     name = "example-brightness"
+    halo = 0  # each image on its own: --scheduler may cut the sequence anywhere
     description = "saturated pixels as occluders (the plugin tutorial's segmenter)"
 
     @dataclass(frozen=True, kw_only=True)
