@@ -35,6 +35,17 @@ RETRIES = 2
 #: how long a Client waits for a scheduler that does not answer, s
 CONNECT_TIMEOUT_S = 20
 NO_DASK = "--scheduler needs Dask: pip install 'colmask[dask]'"
+#: the Dask settings a ``local:N`` cluster starts with, each of which made PatchMatch
+#: slower on a worker than in a local job process (docs/scale-out.md, "Keep the workers'
+#: CPU for the tasks": together 12-24 % of the depth stage): glibc's MALLOC_TRIM_THRESHOLD_,
+#: which turns off malloc's adaptive mmap threshold, so that every large array is mapped
+#: and unmapped afresh; the statistical profiler, which takes the GIL every 10 ms to walk
+#: the task's stack; the event loop's 20 ms health tick
+LOCAL_WORKER_CONFIG = {
+    "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
+    "distributed.worker.profile.enabled": False,
+    "distributed.admin.tick.interval": "1s",
+}
 
 
 def resolve(scheduler: str | None) -> str | None:
@@ -158,6 +169,7 @@ def _client(scheduler: str, jobs: int):
     """A connected ``distributed.Client`` (and its LocalCluster for ``local:N``), closed on
     exit."""
     try:
+        import dask
         import distributed
     except ImportError as exc:
         raise ColmaskError(NO_DASK) from exc
@@ -166,10 +178,11 @@ def _client(scheduler: str, jobs: int):
     if count is not None:
         # the dashboard needs bokeh, which dask[distributed] does not bring
         dashboard = ":0" if importlib.util.find_spec("bokeh") is not None else None
-        cluster = distributed.LocalCluster(
-            n_workers=count, threads_per_worker=1, processes=True, host="127.0.0.1",
-            dashboard_address=dashboard,
-        )
+        with dask.config.set(LOCAL_WORKER_CONFIG):
+            cluster = distributed.LocalCluster(
+                n_workers=count, threads_per_worker=1, processes=True, host="127.0.0.1",
+                dashboard_address=dashboard,
+            )
         address = cluster
     else:
         address = scheduler

@@ -107,6 +107,19 @@ def test_an_unreachable_scheduler_is_one_line(monkeypatch):
 
 
 @needs_dask
+@pytest.mark.timeout(60)
+def test_local_workers_keep_malloc_adaptive(monkeypatch):
+    # Dask's default MALLOC_TRIM_THRESHOLD_ made every view's arrays fresh mmaps: the depth
+    # stage ran ~20 % slower on a local:N worker than in a local job process
+    monkeypatch.delenv("MALLOC_TRIM_THRESHOLD_", raising=False)
+    with executors.make_executor("local:1") as pool:
+        env = pool.submit(os.environ.get, "MALLOC_TRIM_THRESHOLD_").result(timeout=30)
+        threads = pool.submit(os.environ.get, "OMP_NUM_THREADS").result(timeout=30)
+    assert env is None
+    assert threads == "1"  # the rest of Dask's worker environment stays
+
+
+@needs_dask
 @pytest.mark.slow  # the fast suite's killed-worker test compares the same maps
 @pytest.mark.timeout(180)
 def test_local_cluster_writes_the_local_default_maps(local_maps, tmp_path):
