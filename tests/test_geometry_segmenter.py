@@ -30,7 +30,8 @@ def texture(h: int, w: int, seed: int) -> np.ndarray:
     return np.dstack([img, 255 - img, np.roll(img, 17, axis=1)]).astype(np.uint8)
 
 
-def write_sequence(folder, n: int, occluder_dy: float = 0.0, parallax: float = 1.5):
+def write_sequence(folder, n: int, occluder_dy: float = 0.0, parallax: float = 1.5,
+                   occluder_dx: float = 0.0):
     """A camera translating along x over a curved textured surface, and a textured
     occluder patch that stays still (``occluder_dy`` = 0) or moves down; masks [H x W].
 
@@ -38,7 +39,8 @@ def write_sequence(folder, n: int, occluder_dy: float = 0.0, parallax: float = 1
     homography within a few px; the flow test needs parallax for a well-posed F.
     """
     base, occ = texture(H, W + 600, 1), texture(80, 90, 3)[..., ::-1]
-    frames, masks = translating_frames(base, occ, (H, W), PATCH, n, occluder_dy, parallax)
+    frames, masks = translating_frames(base, occ, (H, W), PATCH, n, occluder_dy, parallax,
+                                       occluder_dx)
     folder.mkdir(parents=True, exist_ok=True)
     for t, img in enumerate(frames):
         cv2.imwrite(str(folder / f"f{t:02d}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
@@ -53,21 +55,44 @@ def test_registered_as_the_default_name():
     assert plugins.get("segmenter", "geometry") is GeometrySegmenter
 
 
-def test_still_occluder_found_only_with_the_second_cue(tmp_path):
+def test_still_occluder_found_by_the_second_cue_or_off_the_scene_motion(tmp_path):
     sequence, masks = write_sequence(tmp_path / "images", 8)
     results = list(GeometrySegmenter().segment(sequence))
     assert [r.index for r in results] == list(range(8))
     assert all(r.occluder.shape == (H, W) and r.occluder.dtype == bool for r in results)
     assert np.mean([iou(r, masks[r.index]) for r in results]) > 0.7
-    plain = list(GeometrySegmenter(stationary_cue=False).segment(sequence))
-    # the pure-translation blind spot: still patch and scene agree with one F
-    assert np.mean([iou(r, masks[r.index]) for r in plain]) < 0.2
+    flow_only = GeometrySegmenter(stationary_cue=False)
+    epipolar = GeometrySegmenter(stationary_cue=False)
+    epipolar.config = dataclasses.replace(epipolar.config, flow_scene_px=0.0)
+    # the pure-translation blind spot of the epipolar test: still patch and scene agree
+    # with one F; the flow's distance from the scene's motion has no such blind spot
+    assert np.mean([iou(r, masks[r.index]) for r in epipolar.segment(sequence)]) < 0.2
+    assert np.mean([iou(r, masks[r.index]) for r in flow_only.segment(sequence)]) > 0.5
 
 
 def test_moving_occluder_found_by_the_flow_cue(tmp_path):
     sequence, masks = write_sequence(tmp_path / "images", 5, occluder_dy=8.0, parallax=6.0)
     results = list(GeometrySegmenter(stationary_cue=False).segment(sequence))
     assert np.mean([iou(r, masks[r.index]) for r in results[1:-1]]) > 0.5
+
+
+def test_an_object_moving_along_the_epipolar_lines_is_found_off_the_scene_motion(tmp_path):
+    # the camera translates along x, the object moves along x too (3 px/frame against the
+    # scene's 10): its flow fits F, so only its distance from the scene's motion finds it
+    # (and its matches that leave the scene's motion give the region its votes)
+    sequence, masks = write_sequence(tmp_path / "images", 10, occluder_dx=3.0)
+    on = GeometrySegmenter()
+    on.config = dataclasses.replace(on.config, flow_scene_px=2.0)
+    off = GeometrySegmenter()
+    off.config = dataclasses.replace(off.config, flow_scene_px=0.0)
+    core = slice(2, -2)  # both sides of the sequence in the comparisons
+    found = list(on.segment(sequence))[core]
+    assert np.mean([iou(r, masks[r.index]) for r in found]) > 0.7
+    assert np.mean([iou(r, masks[r.index]) for r in list(off.segment(sequence))[core]]) < 0.3
+    for r in found:  # where the object was and will be (beyond a 3 px band): background now
+        near = cv2.dilate(masks[r.index].astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
+        trail = (masks[max(r.index - 4, 0)] | masks[min(r.index + 4, 9)]) & ~near
+        assert r.occluder[trail].mean() < 0.1
 
 
 def test_scene_score_marks_moved_ground_even_beside_a_still_occluder():
@@ -133,6 +158,34 @@ def test_a_wrong_homography_does_not_make_the_scene_still(tmp_path, monkeypatch)
     assert seg.report()["still_comparisons"]["rejected"] > 0
     assert np.mean([iou(r, masks[r.index]) for r in results]) > 0.7
     assert max(r.occluder.mean() for r in results) < 3 * masks[0].mean()
+
+
+def test_object_completion_fills_a_flat_flank_but_not_a_cable():
+    """A white blob with a few dark spots on textured green ground, its mask the spots and
+    a rim (where the cues have texture): GrabCut in the band completes the flank; a thin
+    bar's mask (a cable) is left as it is; invalid pixels stay out."""
+    from colmask.masks.segmenters.geometry.regions import complete_objects
+
+    rng = np.random.default_rng(0)
+    image = np.clip(rng.normal((60, 140, 60), 15, (160, 240, 3)), 0, 255).astype(np.uint8)
+    truth = np.zeros((160, 240), bool)
+    cv2.ellipse(truth.view(np.uint8), (90, 80), (45, 30), 0, 0, 360, 1, -1)
+    image[truth] = (235, 235, 230)
+    spots = np.zeros_like(truth)
+    for centre in ((70, 70), (100, 90), (115, 72)):
+        cv2.circle(spots.view(np.uint8), centre, 6, 1, -1)
+    image[spots] = (120, 70, 40)
+    rim = truth & ~(cv2.erode(truth.view(np.uint8), np.ones((9, 9), np.uint8)) > 0)
+    partial = (spots | rim) & truth
+    cable = np.zeros_like(truth)
+    cable[10:150, 200:203] = True
+    image[cable] = (30, 30, 30)
+    free = np.ones_like(truth)
+    done = complete_objects(partial | cable, image, free, 0.005, 0.1, 12)
+    assert iou_masks(partial, truth) < 0.6 and iou_masks(done & ~cable, truth) > 0.9
+    assert np.array_equal(done[:, 190:], cable[:, 190:])  # thin: not an object to complete
+    free[:, :90] = False  # the left half moved with the scene
+    assert not complete_objects(partial, image, free, 0.005, 0.1, 12)[:, :90].any()
 
 
 def test_colour_snap_moves_an_offset_boundary_onto_the_occluder():

@@ -95,19 +95,24 @@ def texture(gray: np.ndarray, box: int = 9) -> np.ndarray:
     return cv2.blur(cv2.magnitude(gx, gy), (box, box)) * (1.0 / 8.0)  # Sobel's 3x3 gain: 8
 
 
-def epipolar_term(
-    image: np.ndarray, other: np.ndarray, flow: np.ndarray, F: np.ndarray,
-    threshold: float, low: float, high: float, contrast: float,
-) -> np.ndarray:
+def epipolar_term(flow: np.ndarray, F: np.ndarray, threshold: float, low: float, high: float,
+                  trusted: np.ndarray) -> np.ndarray:
     """Epipolar violation of the dense flow, [h x w] float32 in [0, 1] (work px).
 
     Ramped from ``low`` to ``high`` x ``threshold``, and counted only where the flow
-    is photometrically right (its colour residual is under ``contrast``): flow that
-    does not match, at occlusions or outside the other frame, proves nothing.
+    is ``trusted`` (:func:`flow_trusted`): flow that does not match, at occlusions or
+    outside the other frame, proves nothing.
     """
-    h, w = flow.shape[:2]
     e = epipolar_map(flow, F)
     score = np.clip((e - low * threshold) / max((high - low) * threshold, 1e-6), 0.0, 1.0)
+    return np.where(trusted, score, 0.0).astype(np.float32)
+
+
+def flow_trusted(image: np.ndarray, other: np.ndarray, flow: np.ndarray,
+                 contrast: float) -> np.ndarray:
+    """[h x w] bool: the flow stays inside ``other`` and is photometrically right there
+    (its 5 px colour residual is under ``contrast``)."""
+    h, w = flow.shape[:2]
     xs, ys = _grid(h, w)
     mx, my = xs + flow[..., 0], ys + flow[..., 1]
     warped = cv2.remap(other, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
@@ -115,7 +120,27 @@ def epipolar_term(
         np.abs(image.astype(np.float32) - warped.astype(np.float32)).sum(2), (5, 5)
     )
     inside = (mx >= 0) & (mx <= w - 1) & (my >= 0) & (my <= h - 1)
-    return np.where(inside & (residual < contrast), score, 0.0).astype(np.float32)
+    return inside & (residual < contrast)
+
+
+def scene_motion_term(flow: np.ndarray, H: np.ndarray, low: float, high: float,
+                      trusted: np.ndarray) -> np.ndarray:
+    """How far the flow leaves the scene's motion H (this -> other), [h x w] float32 in
+    [0, 1] (work px): the distance between the flow's end and H's prediction, ramped from
+    ``low`` to ``high`` px, where the flow is ``trusted``. Unlike the epipolar distance
+    it sees motion along the epipolar lines, and under a camera that only turns (no
+    baseline: F is undefined) it is the whole test.
+    """
+    h, w = flow.shape[:2]
+    xs, ys = _grid(h, w)
+    H = H.astype(np.float32)
+    den = H[2, 0] * xs + H[2, 1] * ys + H[2, 2]
+    den = np.where(np.abs(den) < 1e-9, 1e-9, den)
+    px = (H[0, 0] * xs + H[0, 1] * ys + H[0, 2]) / den
+    py = (H[1, 0] * xs + H[1, 1] * ys + H[1, 2]) / den
+    dev = np.hypot(xs + flow[..., 0] - px, ys + flow[..., 1] - py)
+    score = np.clip((dev - low) / max(high - low, 1e-6), 0.0, 1.0)
+    return np.where(trusted, score, 0.0).astype(np.float32)
 
 
 _SUM = np.ones((1, 3), np.float32)  # cv2.transform kernel: sum of the three channels
@@ -244,3 +269,32 @@ def robust_top(
     rows = np.indices(count.shape)
     total = csum[start + take, rows[0], rows[1]] - csum[start, rows[0], rows[1]]
     return np.where(count > 0, total / take, 0.0).astype(np.float32)
+
+
+def scene_deviation(points: tuple[np.ndarray, np.ndarray], H: np.ndarray) -> np.ndarray:
+    """[M] px: how far each match (this frame's, the other's positions, [M x 2] each, work
+    px) ends from where the scene's motion H takes it."""
+    this, other = points
+    if len(this) == 0:
+        return np.zeros(0, np.float32)
+    predicted = cv2.perspectiveTransform(this[None].astype(np.float64), H)[0]
+    return np.linalg.norm(other - predicted, axis=1).astype(np.float32)
+
+
+def off_scene_motion(flow: np.ndarray, H: np.ndarray, points: tuple[np.ndarray, np.ndarray],
+                     inlier: np.ndarray, px: float, trusted: np.ndarray):
+    """The flow's distance from the scene's motion H as a term (:func:`scene_motion_term`)
+    and its sparse evidence: ([h x w] float32, [K x 2] float32 work px of the matches that
+    end more than twice the threshold from H).
+
+    Only where one homography is the scene's motion (a parallax field is smooth across
+    depth edges, and its errors there would count). The scene's own matches (``inlier``)
+    leave H by the parallax it misses, so the term starts at ``px`` or 1.5 x their 90th
+    percentile, whichever is larger, and saturates at twice that.
+    """
+    deviation = scene_deviation(points, H)
+    low = px
+    if inlier.any():
+        low = max(px, 1.5 * float(np.percentile(deviation[inlier], 90)))
+    off = points[0][deviation > 2 * low].astype(np.float32)
+    return scene_motion_term(flow, H, low, 2 * low, trusted), off

@@ -133,3 +133,62 @@ def snap_to_colour(
     out = mask & valid
     out[decided] = (distance[0] < distance[1])[decided]
     return out
+
+
+def _disk(r: int) -> np.ndarray:
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+
+
+def complete_objects(
+    mask: np.ndarray, image: np.ndarray, free: np.ndarray, min_area: float, min_fill: float,
+    band: int, flat: np.ndarray | None = None, iterations: int = 2,
+) -> np.ndarray:
+    """Complete large, compact regions by colour: GrabCut within ``band`` px of each.
+
+    The anomaly cues find an object where it has texture; a moving object's flat parts
+    (a white flank, a plain car door) give no flow and no stillness evidence, so its mask
+    is a scatter of its textured parts. For each connected region of at least
+    ``min_area`` (a share of the image) that fills at least ``min_fill`` of its bounding
+    box (not a cable's thin lines), GrabCut re-decides the pixels within ``band`` px of
+    it: its pixels are probably object, the band probably not, the pixels beyond the
+    band and the ``free`` = False ones (the border, pixels that moved with the scene)
+    surely not. Only ``flat`` pixels (where the cues had no texture to judge by; None: any)
+    may join: a textured pixel the cues left out had its evidence. image: [h x w x 3]
+    uint8; free, flat: [h x w] bool.
+    """
+    if min_area <= 0 or not mask.any():
+        return mask
+    h, w = mask.shape
+    # an object's textured parts, a few px apart, are one object
+    grouped = cv2.dilate(mask.astype(np.uint8), _disk(max(1, band // 2)))
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(grouped, connectivity=8)
+    labels[~mask] = 0
+    out = mask.copy()
+    for i in range(1, n):
+        x, y, bw, bh, _ = stats[i]
+        x0, y0 = max(0, x - 2 * band), max(0, y - 2 * band)
+        x1, y1 = min(w, x + bw + 2 * band), min(h, y + bh + 2 * band)
+        region = labels[y0:y1, x0:x1] == i
+        area = int(region.sum())
+        if area < min_area * mask.size or area < min_fill * bw * bh:
+            continue
+        near = cv2.dilate(region.astype(np.uint8), _disk(band)) > 0
+        others = (labels[y0:y1, x0:x1] > 0) & ~region
+        gc = np.full(region.shape, cv2.GC_BGD, np.uint8)
+        gc[near] = cv2.GC_PR_BGD
+        gc[region] = cv2.GC_PR_FGD
+        gc[cv2.erode(region.astype(np.uint8), _disk(1)) > 0] = cv2.GC_FGD  # it only grows
+        gc[~free[y0:y1, x0:x1] | others] = cv2.GC_BGD
+        if not (gc == cv2.GC_BGD).any():
+            continue  # nothing is surely background: no colour model for it
+        cv2.setRNGSeed(i)  # GrabCut's k-means: the same masks whatever ran before
+        try:
+            cv2.grabCut(np.ascontiguousarray(image[y0:y1, x0:x1]), gc, None,
+                        np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64),
+                        iterations, cv2.GC_INIT_WITH_MASK)
+        except cv2.error:
+            continue  # a degenerate colour model (too few pixels of a class)
+        decided = near & ~others & (region | (True if flat is None else flat[y0:y1, x0:x1]))
+        crop = out[y0:y1, x0:x1]
+        crop[decided] = ((gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD))[decided]
+    return out

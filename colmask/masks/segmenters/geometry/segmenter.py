@@ -5,9 +5,11 @@ Per image (sequence order, as a stream with a lag of ``still_offsets`` frames):
 1. sparse prompts (``prompts``): matches of both temporal pairs, the
    dominant epipolar geometry F and homography H, weighted outliers, grid
    cells and prompt points (recorded in ``prompts.json``);
-2. flow cue (``cues.epipolar_term``): DIS optical flow to each neighbour,
-   tested against that pair's F; the minimum over the two pairs, since an
-   occluder violates both and flow failures at the frame edge hit one;
+2. flow cue (``cues.epipolar_term``, ``cues.scene_motion_term``): DIS optical
+   flow to each neighbour, tested against that pair's F and against the scene's
+   motion (an object moving along its epipolar lines, a camera that only turns);
+   the minimum over the two pairs, since an occluder violates both and flow
+   failures at the frame edge hit one;
 3. stillness cue, the second cue (``cues.stillness_map``): for frames up
    to ``still_offsets`` away, does "this pixel did not move" explain the
    colours better than the scene's motion H? Robustly combined over the
@@ -18,8 +20,10 @@ Per image (sequence order, as a stream with a lag of ``still_offsets`` frames):
 4. regions (``regions``): hysteresis on max(flow, stillness), a small closing,
    the frame border removed, and only regions that hold at least
    ``min_votes`` sparse outliers kept (the grid's vote test on whole regions;
-   no-grid: one outlier is enough); enclosed flat holes are filled; the
-   boundary band is re-decided by local colour, twice;
+   no-grid: one outlier is enough; matches that leave the scene's motion vote
+   too); enclosed flat holes are filled; the boundary band is re-decided by
+   local colour, twice; large compact regions are completed by GrabCut in a band
+   (``regions.complete_objects``: a moving object's flat parts);
 5. frames whose pairs all failed take the nearest earlier (else later) mask:
    occluders that hang from the camera rig stay put in the image.
 
@@ -70,6 +74,7 @@ class GeometryOptions:
     epipolar_high: float = 3.0  # ... and saturates here
     flow_contrast: float = 45.0  # RGB-sum residual above which a pixel's flow is not trusted
     flow_scene_test: bool = True  # ... nor where the scene's motion fits the colours as well
+    flow_scene_px: float = 2.0  # flow this far from the scene's motion starts to count (0: off)
     stationary_cue: bool = True  # second cue: photometric stillness test (docs/masks.md)
     still_offsets: int = 4  # frames either side compared with the zero-motion hypothesis
     still_box: int = 3  # px, residual window of the stillness test
@@ -98,6 +103,9 @@ class GeometryOptions:
     snap_band: int = 2  # px, the boundary band re-decided by local colour (0 = off)
     snap_window: int = 61  # px, window of the local class colours
     snap_passes: int = 2  # the second pass follows the boundary the first one moved
+    complete_area: float = 0.005  # image share of a region completed by GrabCut (0: off) ...
+    complete_fill: float = 0.2  # ... that fills this much of its box (not a cable) ...
+    complete_band: int = 12  # px, ... within this band
     edge_margin: float = 0.02  # fraction of the width: no flow evidence this close to the edge
     support: bool = True  # keep only regions holding enough sparse outliers (the grid's test)
     support_radius: float = 1.0  # x grid cell: an outlier this close counts for a region
@@ -271,8 +279,7 @@ class GeometrySegmenter(SequenceReport, Segmenter):
         H = cues.to_work(pair.H_this_to_other, s, "H")
         if not pair.inlier.any():
             return parallax.Step(H)
-        this = (pair.points_this + 0.5) * s - 0.5
-        other = (pair.points_other + 0.5) * s - 0.5
+        this, other = self._work_points(pair)
         by_h = cv2.perspectiveTransform(this[None].astype(np.float64), H)[0]
         h_error = np.linalg.norm(by_h - other, axis=1)
         if np.mean(h_error[pair.inlier] <= self._prompt_options.ransac_threshold * s) >= (
@@ -286,6 +293,10 @@ class GeometrySegmenter(SequenceReport, Segmenter):
         field = parallax.residual_field(this[scene], other[scene], H, self._work,
                                          o.parallax_sigma)
         return parallax.Step(H, field)
+
+    def _work_points(self, pair: PairGeometry) -> tuple[np.ndarray, np.ndarray]:
+        s = self._scale
+        return (pair.points_this + 0.5) * s - 0.5, (pair.points_other + 0.5) * s - 0.5
 
     def _image(self, k: int) -> np.ndarray:
         if k not in self._images:
@@ -376,6 +387,7 @@ class GeometrySegmenter(SequenceReport, Segmenter):
         image = self._image(c)
         gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
         epi, explained = [], []
+        votes = [prompts.outliers * self._scale]  # sparse evidence for the region test
         blind = cues.texture(gray) < o.flow_texture if o.flow_texture > 0 else None
         for pair in prompts.pairs if o.flow_cue else []:
             if not pair.ok or pair.F_this_to_other is None:
@@ -383,11 +395,15 @@ class GeometrySegmenter(SequenceReport, Segmenter):
             other = self._image(pair.other)
             flow = self._flow(gray, cv2.cvtColor(other, cv2.COLOR_RGB2GRAY))
             F = cues.to_work(pair.F_this_to_other, self._scale, "F")
-            term = cues.epipolar_term(
-                image, other, flow, F, po.ransac_threshold * self._scale,
-                o.epipolar_low, o.epipolar_high, o.flow_contrast,
-            )
+            trusted = cues.flow_trusted(image, other, flow, o.flow_contrast)
+            term = cues.epipolar_term(flow, F, po.ransac_threshold * self._scale,
+                                      o.epipolar_low, o.epipolar_high, trusted)
             where, share = self._scene(c, pair.other), None
+            if where is not None and where.shape == (3, 3) and o.flow_scene_px > 0:
+                moved, off = cues.off_scene_motion(flow, where, self._work_points(pair),
+                                                   pair.inlier, o.flow_scene_px, trusted)
+                term = np.maximum(term, moved)
+                votes.append(off)
             if where is not None:
                 fits = cues.scene_fit_map(
                     image, other, where, o.still_box, o.scene_slack, o.scene_fit
@@ -445,16 +461,18 @@ class GeometrySegmenter(SequenceReport, Segmenter):
         candidate = regions.hysteresis(anomaly, o.anomaly_threshold, o.grow_threshold)
         candidate = regions.close(candidate, o.closing)
         candidate &= ~self._border(c) & ~scene
-        votes = po.min_votes if po.grid else 1
+        min_votes = po.min_votes if po.grid else 1
         radius = max(2.0, o.support_radius * po.cell_size * self._scale)
         if o.support:
             candidate = regions.supported_regions(
-                candidate, prompts.outliers * self._scale, radius, votes
+                candidate, np.concatenate(votes), radius, min_votes
             )
         mask = regions.fill_holes(candidate, o.max_hole * candidate.size) & ~scene
         free = ~self._border(c) & ~scene
         for _ in range(o.snap_passes):
             mask = regions.snap_to_colour(mask, image, free, o.snap_band, o.snap_window)
+        mask = regions.complete_objects(mask, image, free, o.complete_area, o.complete_fill,
+                                        o.complete_band, blind)
         result.occluder = cv2.resize(
             mask.astype(np.uint8), self._full[::-1], interpolation=cv2.INTER_NEAREST
         ).astype(bool)
