@@ -11,7 +11,7 @@ What it measures, from OUT (nothing here is assumed where the run has it):
   photometric and geometric seconds, and the bytes it reads (its image and mask, its
   sources' images; in the geometric pass its own and its sources' photometric depth and
   normal maps) and writes (every map of the view);
-- Dask's cost per task: the ``dask-1`` run's stage seconds less ``local-1``'s, per view;
+- Dask's cost per view: the ``dask-1`` run's stage seconds less ``local-1``'s, per view;
   its fixed cost (cluster start, imports on the workers): the rest of the wall difference;
 - fusion, the serial reduce: ``colmask fuse`` on the ``local-1`` workspace, run once here
   (the seconds of its ``fuse_report.json``: without the command's start);
@@ -27,8 +27,9 @@ What it assumes (stated in the printout and in docs/scale-out.md):
 - SfM runs serially (one SQLite writer) at ``--sfm-s-per-frame`` seconds per frame at the
   run's size (default 0.468: crane-easy, 60 frames, colmask's masks, docs/benchmarks.md),
   scaled by the pixel count too (SIFT extraction dominates; an upper bound for matching);
-- a worker is one process with one thread, like the run's; the shared filesystem gives
-  each worker ``--bandwidth`` MB/s (default 100), and transfers do not overlap compute.
+- a worker is one process with one thread, like the run's; "1 worker" is the local
+  default (no Dask costs), more are Dask workers; the shared filesystem gives each worker
+  ``--bandwidth`` MB/s (default 100), and transfers do not overlap compute.
 """
 
 from __future__ import annotations
@@ -96,7 +97,7 @@ def main() -> int:
     read = statistics.median(t["read_bytes"] for t in tasks)
     written = statistics.median(t["written_bytes"] for t in tasks)
     stage, wall = bench["stage_median_s"], bench["median_s"]
-    per_task_overhead = max(0.0, (stage["dask-1"] - stage["local-1"]) / n)
+    per_view_overhead = max(0.0, (stage["dask-1"] - stage["local-1"]) / n)
     fixed = max(0.0, (wall["dask-1"] - stage["dask-1"]) - (wall["local-1"] - stage["local-1"]))
 
     fused = ws / "bench_fused.ply"
@@ -117,9 +118,10 @@ def main() -> int:
     rows = []
     for w in args.workers:
         waves = math.ceil(frames / w)
-        depth = waves * (view_s + io_s + per_task_overhead) + (fixed if w > 1 else 0.0)
+        dask = w > 1  # one worker: the local default
+        depth = waves * (view_s + io_s + (per_view_overhead if dask else 0.0)) + dask * fixed
         masking = None if mask_s is None else (
-            math.ceil(frames / w) * mask_s * (1 + (mask_overhead if w > 1 else 0.0)))
+            math.ceil(frames / w) * mask_s * (1 + (mask_overhead if dask else 0.0)))
         total = sfm + depth + fusion + (masking or 0.0)
         rows.append({"workers": w, "sfm_s": round(sfm), "masks_s": masking and round(masking),
                      "depth_s": round(depth), "fusion_s": round(fusion),
@@ -131,7 +133,7 @@ def main() -> int:
             "depth_s_per_view": round(per_view, 2),
             "read_mb_per_view": round(read / 1e6, 2),
             "written_mb_per_view": round(written / 1e6, 2),
-            "dask_s_per_task": round(per_task_overhead, 3), "dask_fixed_s": round(fixed, 1),
+            "dask_s_per_view": round(per_view_overhead, 3), "dask_fixed_s": round(fixed, 1),
             "fusion_s": round(fuse_s, 1), "masks_s_per_frame": mask_s and round(mask_s, 3),
             "masks_dask_overhead": mask_overhead and round(mask_overhead, 3),
         },
