@@ -398,12 +398,11 @@ class GeometrySegmenter(SequenceReport, Segmenter):
             trusted = cues.flow_trusted(image, other, flow, o.flow_contrast)
             term = cues.epipolar_term(flow, F, po.ransac_threshold * self._scale,
                                       o.epipolar_low, o.epipolar_high, trusted)
-            where, share = self._scene(c, pair.other), None
+            where, share, off = self._scene(c, pair.other), None, None
             if where is not None and where.shape == (3, 3) and o.flow_scene_px > 0:
                 moved, off = cues.off_scene_motion(flow, where, self._work_points(pair),
                                                    pair.inlier, o.flow_scene_px, trusted)
                 term = np.maximum(term, moved)
-                votes.append(off)
             if where is not None:
                 fits = cues.scene_fit_map(
                     image, other, where, o.still_box, o.scene_slack, o.scene_fit
@@ -422,6 +421,8 @@ class GeometrySegmenter(SequenceReport, Segmenter):
             if share is not None and share < o.min_scene_explained:
                 continue  # this pair's motion model does not fit: its flow proves nothing
             epi.append(term)
+            if off is not None:  # ... nor its matches off the scene's motion
+                votes.append(off)
         # abstain where no neighbour's motion model fits (one may fail across a fast slew)
         unfit = bool(explained) and max(explained) < o.min_scene_explained
         still = self._stillness(c, image) if o.stationary_cue and not unfit else []
