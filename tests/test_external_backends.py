@@ -1,12 +1,13 @@
 """External MVS backends: colmap (pycolmap, CUDA), apd-mvs, openmvs.
 
-APD-MVS and OpenMVS cannot run here (no CUDA, no OpenMVS package), so their
-run paths are exercised end to end with STAND-IN executables
+APD-MVS (CUDA only) and OpenMVS (no package; users build it) are not available on
+CI, so their run paths are exercised end to end with STAND-IN executables
 (tests/fakes/fake_apd.py, fake_openmvs.py) that read and write the real
 binaries' file formats but only "reconstruct" the known ground plane. What
 these tests prove: colmask's conversion into each binary's input layout, its
 command line, the collection and conversion of its outputs, and the masking;
-not that the real binaries accept them.
+not that the real binaries accept them. For OpenMVS that is
+tests/test_openmvs_binaries.py, run where $COLMASK_OPENMVS_BIN names a build.
 """
 
 from __future__ import annotations
@@ -282,6 +283,67 @@ def test_openmvs_backend_half_resolution(scene, tmp_path):
         scene.workspace, scene.masks)
     depth = read_array(depth_map_path(scene.workspace, scene.names[0]))
     assert depth.shape == (24, 32)
+
+
+def test_openmvs_relative_workspace(scene, tmp_path, monkeypatch):
+    # OpenMVS reads relative -i/-o/--image-folder paths from its -w folder (so does the
+    # stand-in): colmask must not hand it paths relative to the current folder
+    monkeypatch.chdir(scene.workspace.parent)
+    OpenMVSBackend(openmvs_bin=str(_openmvs_bin(tmp_path))).run(
+        Path(scene.workspace.name), Path(scene.masks.name))
+    _check_maps(scene)
+
+
+def _set_camera(workspace: Path, model: str, params: list[float]) -> None:
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(workspace / "sparse"))
+    cam = rec.cameras[1]
+    cam.model = getattr(pycolmap.CameraModelId, model)
+    cam.params = params
+    rec.write(str(workspace / "sparse"))
+
+
+def test_openmvs_simple_pinhole_is_written_as_pinhole(scene, tmp_path):
+    f, cx, cy = scene.K[0, 0], scene.K[0, 2], scene.K[1, 2]
+    _set_camera(scene.workspace, "SIMPLE_PINHOLE", [f, cx, cy])
+    OpenMVSBackend(openmvs_bin=str(_openmvs_bin(tmp_path))).run(scene.workspace, scene.masks)
+    cameras = (scene.workspace / "openmvs" / "colmap" / "sparse" / "cameras.txt").read_text()
+    assert " PINHOLE 64 48 " in cameras
+    _check_maps(scene)
+    _set_camera(scene.workspace, "SIMPLE_RADIAL", [f, cx, cy, 0.01])
+    with pytest.raises(ColmaskError, match="PINHOLE cameras only but camera 1 is SIMPLE_RADIAL"):
+        OpenMVSBackend(openmvs_bin=str(_openmvs_bin(tmp_path))).run(scene.workspace)
+
+
+def test_openmvs_images_in_subfolders_with_one_basename(scene, tmp_path):
+    # without masks two images may share a basename; each dmap names its image by path
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(scene.workspace / "sparse"))
+    renamed = {}
+    for image, sub in zip(sorted(rec.images.values(), key=lambda i: i.name), "abc", strict=True):
+        new = f"{sub}/frame.png"
+        (scene.workspace / "images" / sub).mkdir()
+        (scene.workspace / "images" / image.name).rename(scene.workspace / "images" / new)
+        renamed[image.name] = new
+        image.name = new
+    rec.write(str(scene.workspace / "sparse"))
+    OpenMVSBackend(openmvs_bin=str(_openmvs_bin(tmp_path))).run(scene.workspace)
+    for name, pose in zip(scene.names, scene.cam_from_world, strict=True):
+        depth = read_array(depth_map_path(scene.workspace, renamed[name]))
+        assert np.allclose(depth, plane_depth(scene.K, pose, scene.size)[0], rtol=1e-5)
+
+
+def test_openmvs_failure_shows_its_error_lines(scene, tmp_path):
+    # OpenMVS logs "error: ..." on stdout, between its banner and a memory report
+    folder = _openmvs_bin(tmp_path)
+    (folder / "DensifyPointCloud").write_text(
+        "#!/bin/sh\necho '01:53:07 [App     ] OpenMVS x64 v2.3.0'\n"
+        "echo '01:53:07 [App     ] error: invalid project'\n"
+        "echo '01:53:07 [App     ] MEMORYINFO: {'\necho '} ENDINFO'\nexit 1\n")
+    with pytest.raises(ColmaskError, match=r"exit code 1\).*its errors: error: invalid project$"):
+        OpenMVSBackend(openmvs_bin=str(folder)).run(scene.workspace, scene.masks)
 
 
 def test_openmvs_missing_binary_and_failure(scene, tmp_path, monkeypatch):

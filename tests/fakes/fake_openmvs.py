@@ -5,19 +5,26 @@ nothing: DensifyPointCloud "reconstructs" the world plane z = 0. The files that
 colmask reads or writes are in their real formats, written from
 ../shared/notes/colmap-openmvs.md without importing colmask:
 
+- As the real ones (checked against OpenMVS v2.3.0), both read relative ``-i``,
+  ``-o``, ``--image-folder`` and scene paths from their ``-w`` folder (``--mask-path``
+  from the current folder) and print their errors as ``error: ...`` on stdout.
 - InterfaceCOLMAP reads the COLMAP *text* model ``-i DIR/sparse/{cameras,images}.txt``
   (PINHOLE only, as the real one). Its output ``-o scene.mvs`` is NOT the real
   boost-serialised scene: it is JSON that only this stand-in reads.
 - DensifyPointCloud reads ``--mask-path DIR/<basename>.mask.png`` (a missing mask
   is fatal), resizes masks nearest-neighbour to depth size, gives pixels equal to
   ``--ignore-mask-label`` depth/normal/confidence 0, writes ``depth%04u.dmap`` in
-  the OpenMVS 2.3 layout (camera-frame normals) and ``<scene>_dense.ply``, and
-  removes the dmaps unless ``--remove-dmaps 0`` (newer OpenMVS's default is 1).
+  the OpenMVS 2.3 layout as v2.3.0 fills it (camera-frame normals; the *depth map's*
+  size as image size, K at that size with pixel centres at integer coordinates; the
+  image path relative to the dmap's folder) and ``<scene>_dense.ply``, and removes
+  the dmaps unless ``--remove-dmaps 0`` (stricter than v2.3.0, whose default is 0,
+  so that colmask must ask to keep them).
 """
 
 from __future__ import annotations
 
 import json
+import os
 import struct
 import sys
 from pathlib import Path
@@ -48,11 +55,16 @@ def qvec_to_R(q):
     ])
 
 
+def at(opt: dict[str, str], path: str) -> Path:
+    """``path`` as OpenMVS reads it: a relative one is inside the ``-w`` folder."""
+    return Path(opt.get("w", ".")) / path
+
+
 def interface_colmap(args: list[str]) -> int:
     _, opt = parse(args)
-    sparse = Path(opt["i"]) / "sparse"
+    sparse = at(opt, opt["i"]) / "sparse"
     if not (sparse / "cameras.txt").is_file():
-        print(f"error: can not read COLMAP model {sparse}", file=sys.stderr)
+        print(f"error: unable to open file '{sparse / 'cameras.txt'}'")
         return 1
     cameras = {}
     for line in (sparse / "cameras.txt").read_text().splitlines():
@@ -60,7 +72,7 @@ def interface_colmap(args: list[str]) -> int:
             continue
         cam_id, model, w, h, *params = line.split()
         if model != "PINHOLE":
-            print(f"error: camera model {model} not supported", file=sys.stderr)
+            print("error: no valid cameras (make sure they are in PINHOLE model)")
             return 1
         fx, fy, cx, cy = map(float, params)
         cameras[cam_id] = {"K": [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], "size": [int(w), int(h)]}
@@ -73,9 +85,9 @@ def interface_colmap(args: list[str]) -> int:
         t = np.array([float(tx), float(ty), float(tz)])
         images.append({"id": int(image_id), "name": name, "R": R.tolist(),
                        "C": (-R.T @ t).tolist(), **cameras[cam_id],
-                       "path": str(Path(opt["image-folder"]) / name)})
+                       "path": str(at(opt, opt["image-folder"]) / name)})
     images.sort(key=lambda im: im["id"])
-    Path(opt["o"]).write_text(json.dumps({"FAKE": "stand-in, not the real .mvs format",
+    at(opt, opt["o"]).write_text(json.dumps({"FAKE": "stand-in, not the real .mvs format",
                                           "images": images}))
     return 0
 
@@ -99,8 +111,12 @@ def pack_dmap(path: Path, image_path: str, ids, image_size, K, R, C, depth, norm
 
 def densify(args: list[str]) -> int:
     positional, opt = parse(args)
-    scene = json.loads(Path(positional[0]).read_text())
     work = Path(opt.get("w", "."))
+    scene_path = at(opt, positional[0])
+    if not scene_path.is_file():
+        print(f"error: unable to open file '{scene_path}'")
+        return 1
+    scene = json.loads(scene_path.read_text())
     level = int(opt.get("resolution-level", "1"))
     label = int(opt.get("ignore-mask-label", "-1"))
     mask_dir = opt.get("mask-path")
@@ -121,10 +137,10 @@ def densify(args: list[str]) -> int:
         normal = np.broadcast_to((R @ [0, 0, 1.0]).astype("<f4"), (dh, dw, 3)).copy()
         conf = np.ones((dh, dw), "<f4")
         if mask_dir is not None and label >= 0:
-            mask_path = Path(mask_dir) / (Path(im["name"]).stem + ".mask.png")
+            mask_path = Path(mask_dir) / (Path(im["name"]).stem + ".mask.png")  # from the cwd
             mask = cv2.imread(str(mask_path), cv2.IMREAD_GRAYSCALE)
             if mask is None:
-                print(f"error: can not load mask '{mask_path}'", file=sys.stderr)
+                print(f"error: Mask image {mask_path} not found")
                 return 1
             mask = cv2.resize(mask, (dw, dh), interpolation=cv2.INTER_NEAREST)
             ignore = mask == label
@@ -133,7 +149,10 @@ def densify(args: list[str]) -> int:
             conf[ignore] = 0
         ids = [index] + [j for j in range(len(scene["images"])) if j != index][:4]
         dmap = work / f"depth{index:04d}.dmap"
-        pack_dmap(dmap, str(Path(im["path"])), ids, (w, h), K, R, C, depth, normal, conf,
+        K_openmvs = Kd.copy()
+        K_openmvs[:2, 2] -= 0.5  # OpenMVS puts pixel centres at integer coordinates
+        rel = os.path.relpath(Path(im["path"]).absolute(), work.absolute())
+        pack_dmap(dmap, rel, ids, (dw, dh), K_openmvs, R, C, depth, normal, conf,
                   np.zeros((dh, dw, 4), np.uint8))
         dmaps.append(dmap)
         good = depth.ravel() > 0
@@ -141,7 +160,7 @@ def densify(args: list[str]) -> int:
     xyz = np.concatenate(points).astype("<f4")
     header = (f"ply\nformat binary_little_endian 1.0\nelement vertex {len(xyz)}\n"
               "property float x\nproperty float y\nproperty float z\nend_header\n")
-    (work / (Path(positional[0]).stem + "_dense.ply")).write_bytes(header.encode() + xyz.tobytes())
+    (work / (scene_path.stem + "_dense.ply")).write_bytes(header.encode() + xyz.tobytes())
     if opt.get("remove-dmaps", "1") != "0":
         for dmap in dmaps:
             dmap.unlink()

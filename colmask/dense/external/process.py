@@ -66,7 +66,24 @@ def tail(text: str, limit: int = TAIL_CHARS) -> str:
     return text if len(text) <= limit else "..." + text[-limit:]
 
 
-def _failure(what: str, cmd: Sequence[str], code: int, stderr: str, stdout: str) -> ColmaskError:
+def marked_lines(text: str, marker: str) -> list[str]:
+    """Each line of ``text`` holding ``marker`` (any case), from the marker on."""
+    found = []
+    for line in text.splitlines():
+        at = line.lower().find(marker.lower())
+        if at >= 0:
+            found.append(line[at:].strip())
+    return found
+
+
+def _failure(what: str, cmd: Sequence[str], code: int, stderr: str, stdout: str,
+             error_marker: str | None = None) -> ColmaskError:
+    marked = marked_lines(stderr + "\n" + stdout, error_marker) if error_marker else []
+    if marked:  # the program's own error lines, not the banner that ends its log
+        return ColmaskError(
+            f"{what} failed (exit code {code}): {' '.join(map(str, cmd))}; its errors: "
+            + tail(" | ".join(marked))
+        )
     shown = tail(stderr) or tail(stdout) or "(no output)"
     return ColmaskError(
         f"{what} failed (exit code {code}): {' '.join(map(str, cmd))}; output tail: "
@@ -77,13 +94,15 @@ def _failure(what: str, cmd: Sequence[str], code: int, stderr: str, stdout: str)
 def run_binary(
     cmd: Sequence[str | os.PathLike], what: str, log_dir: Path, *,
     on_line: Callable[[str], None] | None = None, timeout_s: float | None = None,
-    cwd: Path | None = None,
+    cwd: Path | None = None, error_marker: str | None = None,
 ) -> None:
     """Run ``cmd``; stdout and stderr go to ``log_dir/<name>.{stdout,stderr}.log``.
 
     ``on_line`` sees each stdout line as it arrives (the binary keeps running
-    meanwhile). A non-zero exit raises with the tail of stderr (or stdout);
-    past ``timeout_s`` the binary is killed, even one that prints nothing.
+    meanwhile). A non-zero exit raises with the tail of stderr (or stdout), or,
+    for a binary that logs its errors among everything else (OpenMVS prints
+    ``error: ...`` on stdout before a memory report), with the lines holding
+    ``error_marker``; past ``timeout_s`` the binary is killed, even one that prints nothing.
     """
     cmd = [str(c) for c in cmd]
     log_dir.mkdir(parents=True, exist_ok=True)
@@ -128,4 +147,4 @@ def run_binary(
         raise ColmaskError(f"{what} did not finish within {timeout_s} s: {' '.join(cmd)}")
     if code != 0:
         raise _failure(what, cmd, code, err_log.read_text(errors="replace"),
-                       out_log.read_text(errors="replace"))
+                       out_log.read_text(errors="replace"), error_marker)
