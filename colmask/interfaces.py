@@ -166,7 +166,7 @@ class MVSOptions:
     """What ``colmask mvs`` gives every MVS backend (``colmask.dense.make_backend``); a
     backend's ``Options`` extends this (changing defaults where its own differ)."""
 
-    preset: str = option("paper", "named parameter set ('paper' = Table A1)")
+    preset: str = option("default", "named parameter set ('paper' = Table A1)")
     device: str = option("cpu", "cpu, cuda or cuda:N")
     overwrite: bool = option(False, "recompute the maps of images that are complete")
 

@@ -278,12 +278,14 @@ def test_cli_fuse(exact, tmp_path, capsys):
     out = tmp_path / "cli.ply"
     assert main(["fuse", str(root), "-o", str(out), "--masks", str(root / "masks")]) == 0
     assert out.is_file() and (tmp_path / "fuse_report.json").is_file()
-    assert not json.loads((tmp_path / "fuse_report.json").read_text())["options"]["average"]
-    assert main(["fuse", str(root), "-o", str(out), "--average", "--overwrite"]) == 0
     assert json.loads((tmp_path / "fuse_report.json").read_text())["options"]["average"]
+    assert main(["fuse", str(root), "-o", str(out), "--no-average", "--overwrite"]) == 0
+    assert not json.loads((tmp_path / "fuse_report.json").read_text())["options"]["average"]
+    assert main(["fuse", str(root), "-o", str(out), "--preset", "paper", "--overwrite"]) == 0
+    assert not json.loads((tmp_path / "fuse_report.json").read_text())["options"]["average"]
     assert main(["fuse", str(root), "-o", str(out), "--no-dynamic", "--overwrite"]) == 0
     report = json.loads((tmp_path / "fuse_report.json").read_text())
-    assert report["options"]["dynamic"] is False and not report["options"]["average"]
+    assert report["options"]["dynamic"] is False and report["options"]["average"]
     assert not report["dynamic"]["applied"] and report["dynamic"]["rule"] == "explicit"
     for flags, setting in (([], "auto"), (["--dynamic"], "on"), (["--preset", "paper"], "on"),
                            (["--preset", "paper", "--no-dynamic"], "off")):

@@ -17,7 +17,7 @@ from colmask.cli import main
 from colmask.dense import run
 from colmask.dense.patchmatch.backend import PatchMatchBackend
 from colmask.dense.patchmatch.estimator import PatchMatch, smooth_normals
-from colmask.dense.patchmatch.frames import FrameCache
+from colmask.dense.patchmatch.frames import Frame, FrameCache
 from colmask.dense.patchmatch.frames import Reference as _Reference
 from colmask.dense.patchmatch.kernels.base import _propagation_regions, window_offsets
 from colmask.dense.patchmatch.kernels.torch import _compiled, affine_grid, ncc_cost
@@ -93,6 +93,50 @@ def test_depth_on_a_textured_plane_is_accurate(plane):
     ys, xs = np.nonzero(ok)
     rays = np.stack([xs, ys, np.ones_like(xs)], 1) @ np.linalg.inv(gt["K"]).T
     assert np.all(np.sum(res.normal[ok] * rays, 1) < 0)
+
+
+def test_masks_with_an_occluder_take_the_stricter_cost_cut(plane, tmp_path):
+    """occluder_max_cost replaces max_cost in every image once any mask marks an occluder
+    (their missed parts pass a loose cut); masks with none keep max_cost. mvs_report's
+    cost_cut says which and why."""
+    root, gt = plane
+    options = dataclasses.replace(QUICK, max_cost=2.0, occluder_max_cost=0.0)
+    name = gt["views"][0]["name"]
+    results = {}
+    for case in ("occluder", "none"):
+        work = tmp_path / case
+        shutil.copytree(root, work, ignore=shutil.ignore_patterns("stereo"))
+        if case == "none":  # every mask valid everywhere: no occluder
+            for mask in (work / "masks").iterdir():
+                toy.cv2.imwrite(str(mask), np.full((96, 128), 255, np.uint8))
+        PatchMatchBackend(options=options, threads=1).run(work, work / "masks")
+        report = json.loads((work / "mvs_report.json").read_text())
+        results[case] = report["cost_cut"], read_array(depth_map_path(work, name))
+    (cut, depth), (free_cut, free_depth) = results["occluder"], results["none"]
+    assert cut["max_cost"] == 0.0 and "mark occluders" in cut["why"]
+    assert np.count_nonzero(depth) == 0
+    assert free_cut == {"max_cost": 2.0, "why": "no mask marks an occluder"}
+    assert (free_depth > 0).mean() > 0.9
+    with pytest.raises(ValueError, match="unknown depth_sampling 'disparity'"):
+        PatchMatch(dataclasses.replace(QUICK, depth_sampling="disparity"))
+
+
+def test_inverse_depth_sampling_draws_uniform_disparities():
+    """depth_sampling="inverse": random hypotheses are uniform in 1 / depth over the range
+    (as many near as far over a wide range); "depth": uniform in depth."""
+    frame = Frame(gray=torch.zeros(32, 32), valid=torch.ones(32, 32, dtype=torch.bool),
+                  K=np.array([[100.0, 0, 16], [0, 100.0, 16], [0, 0, 1]]), R=np.eye(3),
+                  t=np.zeros(3))
+    for sampling, transform in (("inverse", lambda z: 1 / z), ("depth", lambda z: z)):
+        pm = PatchMatch(dataclasses.replace(QUICK, depth_sampling=sampling), "cpu")
+        st = _Reference(frame, (1.0, 100.0), "cpu")
+        idx = torch.arange(st.H * st.W)
+        depth, _ = pm._random_hypotheses(st, idx, 8)
+        assert depth.min() >= 1.0 and depth.max() <= 100.0
+        u = (transform(depth) - transform(torch.tensor(1.0))) / (
+            transform(torch.tensor(100.0)) - transform(torch.tensor(1.0)))
+        counts = torch.histc(u.flatten(), bins=4, min=0, max=1)
+        assert counts.min() > 0.2 * u.numel(), (sampling, counts)
 
 
 def _angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -306,7 +350,7 @@ def test_rerun_skips_complete_images(mvs_done):
     before = path.stat().st_mtime_ns
     PatchMatchBackend(options=QUICK, threads=1).run(work, work / "masks")
     assert path.stat().st_mtime_ns == before
-    with pytest.raises(ColmaskError, match="--preset 'paper' -> 'fast'"):  # no mixed maps
+    with pytest.raises(ColmaskError, match="--preset 'default' -> 'fast'"):  # no mixed maps
         run(work, work / "masks", preset="fast")
     assert path.stat().st_mtime_ns == before
 

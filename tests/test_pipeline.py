@@ -114,10 +114,10 @@ def test_run_passes_the_fusion_flags(tmp_path):
 
     parse = build_parser().parse_args
     plain = run_options(parse(["run", str(tmp_path), "-o", str(tmp_path / "w")]))
-    assert plain.fuse_dynamic is None and not plain.fuse_average  # chosen from the maps
+    assert plain.fuse_dynamic is None and plain.fuse_average  # chosen from the maps
     flags = run_options(parse(["run", str(tmp_path), "-o", str(tmp_path / "w"),
-                               "--no-dynamic", "--average"]))
-    assert flags.fuse_dynamic is False and flags.fuse_average
+                               "--no-dynamic", "--no-average"]))
+    assert flags.fuse_dynamic is False and not flags.fuse_average
     always = run_options(parse(["run", str(tmp_path), "-o", str(tmp_path / "w"), "--dynamic"]))
     assert always.fuse_dynamic is True
     with pytest.raises(SystemExit):
@@ -139,14 +139,16 @@ def test_fusion_flags_reach_the_fusion_and_older_runs_resume(finished_run, tiny,
     (old / "run_report.json").write_text(json.dumps(report))
     assert pipeline.run(tiny / "images", old, options) == old  # resumed: nothing to redo
     with pytest.raises(ColmaskError, match="other options"):
-        pipeline.run(tiny / "images", old, dataclasses.replace(options, fuse_average=True))
+        pipeline.run(tiny / "images", old, dataclasses.replace(
+            options, fuse_average=not options.fuse_average))
     # an interrupted run that had not fused yet: only the fusion is redone, with the flags
     (old / "cloud.ply").unlink()
     (old / "run_report.json").unlink()
     (old / INCOMPLETE).touch()
-    flags = dataclasses.replace(options, fuse_dynamic=False, fuse_average=True)
+    flags = dataclasses.replace(options, fuse_dynamic=False,
+                                fuse_average=not options.fuse_average)
     pipeline.run(tiny / "images", old, flags)
     fusion = json.loads((old / "fuse_report.json").read_text())["options"]
-    assert not fusion["dynamic"] and fusion["average"]
+    assert not fusion["dynamic"] and fusion["average"] == (not options.fuse_average)
     before = json.loads((work / "fuse_report.json").read_text())["points"]
     assert json.loads((old / "fuse_report.json").read_text())["points"] > before

@@ -66,7 +66,8 @@ def add_parser(subparsers) -> None:
     parser.add_argument("--mask-preset", default="paper", help="mask preset (default: paper)")
     parser.add_argument("--sfm-preset", default="paper", help="COLMAP preset (default: paper)")
     parser.add_argument(
-        "--mvs-preset", default="paper", help="MVS preset: paper (Table A1) or fast"
+        "--mvs-preset", default="default",
+        help="MVS preset: default, paper (Table A1) or fast (default: default)"
     )
     parser.add_argument("--backend", default="patchmatch", help="MVS backend (default: patchmatch)")
     parser.add_argument(

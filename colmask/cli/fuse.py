@@ -51,9 +51,10 @@ def add_parser(subparsers) -> None:
     parser.add_argument("--near-occluder-consistent", type=int, help="default 2")
     add_dynamic(parser, "dynamic")
     parser.add_argument(
-        "--average", action="store_true", default=None,
+        "--average", action=argparse.BooleanOptionalAction, default=None,
         help="each point and normal: the mean over its reference and supporting source pixels "
-        "(ACMM), not the reference pixel's own (APD-MVS); docs/dense.md, \"Averaged points\"",
+        "(ACMM; default, except --preset paper), or with --no-average the reference pixel's own "
+        "(APD-MVS); docs/dense.md, \"Averaged points\"",
     )
     add_options(parser, "fusion (any FusionOptions field, e.g. num_sources=6)")
     parser.set_defaults(func=run)

@@ -36,7 +36,7 @@ def add_parser(subparsers) -> None:
         help="validity masks in the undistorted frame, COLMAP naming (0 = invalid)",
     )
     parser.add_argument("--backend", default="patchmatch", help="MVS backend (colmask plugins)")
-    add_preset(parser, PRESETS)
+    add_preset(parser, PRESETS, default="default")
     parser.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
     parser.add_argument(
         "--depth-range",

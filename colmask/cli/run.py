@@ -20,7 +20,8 @@ def add_run_args(parser: argparse.ArgumentParser) -> None:
     """Pipeline settings shared by ``run`` and ``compare``."""
     parser.add_argument("--sfm-preset", default="paper", help="COLMAP settings (default: paper)")
     parser.add_argument(
-        "--mvs-preset", default="paper", help="PatchMatch settings: paper (Table A1) or fast"
+        "--mvs-preset", default="default",
+        help="PatchMatch settings: default, paper (Table A1) or fast (default: default)"
     )
     parser.add_argument("--backend", default="patchmatch", help="MVS backend (default: patchmatch)")
     parser.add_argument(
@@ -34,8 +35,9 @@ def add_run_args(parser: argparse.ArgumentParser) -> None:
     add_mask_margin(parser)
     add_dynamic(parser, "fuse_dynamic")
     parser.add_argument(
-        "--average", dest="fuse_average", action="store_true",
-        help="fused points averaged over their supporting pixels (colmask fuse --average)",
+        "--average", dest="fuse_average", action=argparse.BooleanOptionalAction, default=True,
+        help="fused points averaged over their supporting pixels (colmask fuse --average; "
+        "default), or --no-average: each reference pixel's own (APD-MVS)",
     )
 
 

@@ -40,7 +40,7 @@ STAGE_OPTIONS = ("preset", "device", "overwrite")
 def make_backend(
     backend: str = "patchmatch",
     *,
-    preset: str = "paper",
+    preset: str = "default",
     device: str = "cpu",
     overwrite: bool = False,
     depth_range: tuple[float, float] | None = None,

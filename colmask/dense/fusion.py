@@ -85,12 +85,13 @@ class FusionOptions:
     average: bool = False
 
 
-#: ``paper`` is Table A1 (its dynamic thresholds always); ``default`` and ``fast`` (fewer
-#: sources) choose the thresholds from the maps
+#: ``paper`` is Table A1 (its dynamic thresholds always, APD-MVS's points); ``default`` and
+#: ``fast`` (fewer sources) choose the thresholds from the maps and average each point over
+#: its supporting pixels (docs/dense.md, "Averaged points")
 PRESETS = {
     "paper": FusionOptions(dynamic=True),
-    "default": FusionOptions(),
-    "fast": FusionOptions(num_sources=6),
+    "default": FusionOptions(average=True),
+    "fast": FusionOptions(num_sources=6, average=True),
 }
 
 

@@ -79,6 +79,14 @@ class DenseMasks:
         size = (view.width, view.height)
         return grow_occluders(valid, self._borders[size], margin_px(self.margin, size))
 
+    def occluder_image(self) -> str | None:
+        """The name of the first view whose mask marks an occluder (an invalid pixel off
+        the frame border), or None when no mask does (every mask read once more)."""
+        for view in self.ws.views:
+            if (~self.read(view) & ~self._borders[(view.width, view.height)]).any():
+                return view.name
+        return None
+
     def near_occluder(
         self, view: View, distance: float, read: np.ndarray | None = None
     ) -> np.ndarray:

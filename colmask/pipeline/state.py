@@ -23,7 +23,7 @@ class RunOptions:
     segmenter_options: dict[str, Any] | None = None  # e.g. {"masks_from": ...} for `folder`
     mask_preset: str = "paper"  # prompt / segmentation preset
     sfm_preset: str = "paper"  # COLMAP settings, Table A1
-    mvs_preset: str = "paper"  # PatchMatch settings, Table A1 (`fast` for quick runs)
+    mvs_preset: str = "default"  # PatchMatch settings (`paper`: Table A1, `fast`: quick runs)
     backend: str = "patchmatch"  # MVS backend
     #: the backend's own options (--mvs-option KEY=VALUE; `colmask plugins NAME` lists them)
     backend_options: dict[str, Any] | None = None
@@ -36,7 +36,7 @@ class RunOptions:
     # APD's dynamic-consistency test in fusion: None = thresholds chosen from the maps, True =
     # Table A1's always, False = none (docs/dense.md)
     fuse_dynamic: bool | None = None
-    fuse_average: bool = False  # fused points: mean of their supporting pixels (ACMM)
+    fuse_average: bool = True  # fused points: mean of their supporting pixels (ACMM)
     refine_masks: bool = False  # pose-aware second mask pass from the first SfM (docs/masks.md)
     #: where the depth stage's tasks run: None = $COLMASK_SCHEDULER, else local job processes;
     #: "local:N" or a Dask scheduler's address (docs/scale-out.md)
@@ -63,8 +63,8 @@ FLAGS = {
     "backend": "--backend", "backend_options": "--mvs-option", "mvs_preset": "--mvs-preset",
     "dense_masks": "--no-dense-masks",
     "mask_margin": "--mask-margin", "fuse_dynamic": "--dynamic/--no-dynamic",
-    "fuse_average": "--average", "device": "--mvs-device", "refine_masks": "--refine-masks",
-    "scheduler": "--scheduler",
+    "fuse_average": "--average/--no-average", "device": "--mvs-device",
+    "refine_masks": "--refine-masks", "scheduler": "--scheduler",
 }
 #: options that change how fast a stage runs, not what it writes (within float rounding):
 #: the MVS device, and the segmenter's (``segmenter_options["device"]``)

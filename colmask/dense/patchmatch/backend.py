@@ -234,6 +234,22 @@ class PatchMatchBackend(MVSBackend):
         if recorded != settings:
             write_json(path, settings)
 
+    @staticmethod
+    def _cost_cut(o: PatchMatchOptions, masks: DenseMasks | None):
+        """The options with the final cost cut this run applies, and mvs_report's
+        ``cost_cut``: ``occluder_max_cost`` when the masks mark an occluder in any image
+        (their missed parts are what the looser cut lets through), else ``max_cost``."""
+        found = None
+        if o.occluder_max_cost is not None and masks is not None:
+            found = masks.occluder_image()
+        if found is None:
+            why = ("no mask marks an occluder" if masks is not None else "no masks")
+            return o, {"max_cost": o.max_cost, "why": why}
+        return dataclasses.replace(o, max_cost=o.occluder_max_cost), {
+            "max_cost": o.occluder_max_cost,
+            "why": f"the masks mark occluders ({found} and maybe others): the stricter cut "
+                   "in every image"}
+
     def run(self, workspace: Path, masks_dir: Path | None = None) -> Path:
         import torch
 
@@ -258,6 +274,7 @@ class PatchMatchBackend(MVSBackend):
             if masks_dir is not None:  # every image has a mask of its size, before any work
                 masks = DenseMasks(ws, masks_dir, self.mask_margin)
         self._check_settings(workspace, self._settings(workspace, o, masks_dir))
+        o, cut = self._cost_cut(o, masks)
         selection = ViewSelectionOptions(max_candidates=o.max_candidates, num_sources=o.num_sources)
         plan: dict[int, dict[str, Any]] = {}
         skipped: list[dict[str, str]] = []
@@ -350,6 +367,7 @@ class PatchMatchBackend(MVSBackend):
             "jobs": workers if scheduler else jobs,
             **({"scheduler": scheduler} if scheduler else {}),
             "kernel": o.kernel,
+            "cost_cut": cut,
             **(masks.report() if masks is not None else {"masks": None}),
             "skipped": skipped,
             "size": [ws.views[0].width, ws.views[0].height],

@@ -36,7 +36,7 @@ from colmask.dense.patchmatch.kernels import native
 from colmask.dense.patchmatch.kernels.base import CostKernel
 from colmask.dense.patchmatch.kernels.native import NativeKernel
 from colmask.dense.patchmatch.kernels.torch import TorchKernel
-from colmask.dense.patchmatch.options import KERNELS, PatchMatchOptions
+from colmask.dense.patchmatch.options import DEPTH_SAMPLING, KERNELS, PatchMatchOptions
 
 #: the kernel classes by PatchMatchOptions.kernel (as resolve_kernel resolves it)
 KERNEL_CLASSES: dict[str, type[CostKernel]] = {"native": NativeKernel, "torch": TorchKernel}
@@ -98,6 +98,9 @@ class PatchMatch:
     """Estimates one reference view's depth and normal map from its source views."""
 
     def __init__(self, options: PatchMatchOptions, device: str | torch.device = "cpu") -> None:
+        if options.depth_sampling not in DEPTH_SAMPLING:
+            raise ValueError(f"unknown depth_sampling {options.depth_sampling!r}; valid: "
+                             f"{', '.join(DEPTH_SAMPLING)}")
         self.o = options
         self.device = torch.device(device)
         #: the matching cost (kernels/), chosen once
@@ -176,10 +179,14 @@ class PatchMatch:
     def _random_hypotheses(
         self, st: Reference, idx: torch.Tensor, k: int
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """[N x k] depths uniform in range and [N x k x 3] unit normals facing the camera."""
+        """[N x k] depths uniform in range (in depth or in inverse depth, as
+        ``depth_sampling`` says) and [N x k x 3] unit normals facing the camera."""
         n = len(idx)
         u = torch.rand(n, k, generator=st.gen, device=self.device)
-        depth = st.lo + u * (st.hi - st.lo)
+        if self.o.depth_sampling == "inverse":
+            depth = 1 / (1 / st.lo + u * (1 / st.hi - 1 / st.lo))
+        else:
+            depth = st.lo + u * (st.hi - st.lo)
         normal = torch.randn(n, k, 3, generator=st.gen, device=self.device)
         normal = F.normalize(normal, dim=-1)
         facing = (normal * st.rays[idx, None, :]).sum(-1, keepdim=True)

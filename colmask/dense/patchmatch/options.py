@@ -32,6 +32,9 @@ class PatchMatchOptions:
     sigma_spatial: float = 5.0  # px, bilateral NCC weight (Table A1: 5)
     sigma_color: float = 3.0  # grey levels, bilateral NCC weight (Table A1: 3)
     depth_range_scale: tuple[float, float] = (0.6, 1.2)  # x sparse dmin / dmax (Table A1)
+    # random hypotheses uniform in "depth" (APD-MVS, ACMM) or in "inverse" depth, i.e. in
+    # disparity: as many near as far hypotheses over a wide range (docs/dense.md, "Presets")
+    depth_sampling: str = "depth"
     far_lines: tuple[int, ...] = tuple(range(3, 24, 2))  # px, ACMM far-line candidate distances
     refine_candidates: int = 4  # random / perturbed hypotheses per refinement step (ACMM: 6)
     depth_perturbation: float = 0.02  # relative depth, first refinement (APD: +-2 %)
@@ -48,6 +51,10 @@ class PatchMatchOptions:
     geometric_weight: float = 0.2  # weight of the forward-backward reprojection error (APD: 0.2)
     geometric_max_px: float = 3.0  # px, the reprojection error is capped here (APD: 3)
     max_cost: float = 0.6  # final cost at or above this: no depth (unreliable)
+    # the cut instead, in every image, when the masks mark an occluder in any image: the
+    # parts of an occluder that they missed are what a looser max_cost lets through
+    # (docs/dense.md, "Presets"); None = max_cost
+    occluder_max_cost: float | None = None
     # px at the matching scale: each written normal is the mean over its (2r+1)^2 neighbours
     # whose depth is within normal_smoothing_depth of its own (docs/dense.md, "Smoothed
     # normals"); 0 = the planes' own normals
@@ -59,6 +66,16 @@ class PatchMatchOptions:
 
 
 PRESETS = {
+    # the default: the paper's matching with one photometric pass at full scale after the
+    # three at half scale, hypotheses uniform in disparity and a looser final cost cut;
+    # chosen on Middlebury Teddy / Venus and Sceaux, judged on the held-out pairs and
+    # crane seeds (docs/dense.md, "Presets"; docs/benchmarks.md)
+    "default": PatchMatchOptions(
+        iterations=(3, 1),
+        depth_sampling="inverse",
+        max_cost=1.0,
+        occluder_max_cost=0.6,
+    ),
     "paper": PatchMatchOptions(),
     # half-resolution matching, upsampled along the planes: a quarter of the pixels
     "fast": PatchMatchOptions(
@@ -72,3 +89,4 @@ PRESETS = {
 }
 
 KERNELS = ("auto", "native", "torch")  # PatchMatchOptions.kernel, colmask mvs --kernel
+DEPTH_SAMPLING = ("depth", "inverse")  # PatchMatchOptions.depth_sampling
