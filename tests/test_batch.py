@@ -116,7 +116,7 @@ def test_changed_options_are_not_skipped(batch_done, tmp_path):
     changed.write_text(json.dumps(data))
     rows = batch.run(changed, out)
     assert rows[0]["status"] == "failed"
-    assert "holds a finished run with other options (--average False -> True)" in \
+    assert "holds a finished run with other options (--average/--no-average False -> True)" in \
         rows[0]["reason"]
 
 
