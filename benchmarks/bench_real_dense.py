@@ -17,17 +17,20 @@ full resolution; a build of the user's, never shipped here) one after the other 
 of the run's undistorted workspace, and prints wall seconds, points and each colmask
 cloud's agreement with OpenMVS's (precision / recall at 0.5 % of the diagonal of its box).
 
-    python benchmarks/bench_real_dense.py -o /tmp/middlebury --middlebury --mvs-preset paper
+    python benchmarks/bench_real_dense.py -o /tmp/middlebury --middlebury --mvs-preset default
 
-``--middlebury`` instead measures depth against ground truth on Middlebury 2014
-Motorcycle (Scharstein et al., GCPR 2014), the quarter-resolution rectified pair
+``--middlebury`` instead measures depth against ground truth on two-view pairs: Middlebury
+2014 Motorcycle (Scharstein et al., GCPR 2014), the quarter-resolution rectified pair
 (741 x 500) with its left disparity map that scikit-image ships
-(``skimage.data.stereo_motorcycle``): a two-view workspace (true calibration, sparse
-points from SIFT matches on the rectified rows), ``colmask mvs`` with the depth range
-of the calibration's ``ndisp`` (as SGBM gets ``numDisparities``), and OpenCV's
-StereoSGBM in the same run. Prints bad-1 / bad-2 (share of the pixels with a ground
-truth whose disparity is off by more than 1 / 2 px; a pixel without an estimate counts
-as bad), the same over the estimated pixels only, the share estimated, and seconds.
+(``skimage.data.stereo_motorcycle``), and the 2001 / 2003 pairs of ``PAIRS`` found in
+``--pairs`` (default ``$COLMASK_DATA/middlebury``; ``TUNING`` names the tuning split, the
+rest is held out). Each becomes a two-view workspace (its calibration, or ``UNCALIBRATED``;
+sparse points from SIFT matches on the rectified rows); ``colmask mvs`` gets the depth
+range of disparities 0.5 ... ``ndisp`` (as SGBM gets ``numDisparities``), and OpenCV's
+StereoSGBM runs in the same run. Prints bad-2 (share of the pixels with a ground truth
+whose disparity is off by more than 2 px; a pixel without an estimate counts as bad), the
+same over the pixels the right view sees, bad-1, bad-2 over the estimated pixels only,
+the share estimated, and seconds; ``OUT/middlebury.json`` holds every figure.
 """
 
 from __future__ import annotations
