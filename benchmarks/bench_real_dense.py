@@ -325,21 +325,17 @@ def main() -> int:
     return 0
 
 
-def agreement(cloud: Path, reference: Path) -> dict:
-    """Precision / recall / F of ``cloud`` against ``reference`` (PLYs) at 0.5 % of the
-    diagonal of the reference's box (its 0.5-99.5 percentiles per axis, so that a few
-    stray points do not stretch it): the share of each cloud's points within that distance
-    of the other's."""
-    import open3d as o3d
-    from scipy.spatial import cKDTree
+def agreement(cloud: np.ndarray, reference: np.ndarray) -> dict:
+    """Precision / recall / F of ``cloud`` against ``reference`` ([N x 3] points) at 0.5 %
+    of the diagonal of the reference's box (its 0.5-99.5 percentiles per axis, so that a
+    few stray points do not stretch it): ``evaluate_points``' accuracy and completeness
+    with the reference as the ground truth."""
+    from colmask.evaluate.dense import evaluate_points
 
-    a, b = (np.asarray(o3d.io.read_point_cloud(str(p)).points) for p in (cloud, reference))
-    tau = 0.005 * float(np.linalg.norm(np.percentile(b, 99.5, 0) - np.percentile(b, 0.5, 0)))
-    precision = float((cKDTree(b).query(a, distance_upper_bound=tau)[0] < tau).mean())
-    recall = float((cKDTree(a).query(b, distance_upper_bound=tau)[0] < tau).mean())
-    return {"tau": tau, "precision": precision, "recall": recall,
-            "f": 2 * precision * recall / max(precision + recall, 1e-12),
-            "points": len(a), "reference_points": len(b)}
+    box = np.percentile(reference, 99.5, 0) - np.percentile(reference, 0.5, 0)
+    tau = 0.005 * float(np.linalg.norm(box))
+    (row,) = evaluate_points(cloud, reference, tolerances=(tau,))["per_tolerance"]
+    return {"precision": row["accuracy"], "recall": row["completeness"], "f": row["f1"]}
 
 
 def side_by_side(dense: Path, out: Path, presets: list[str], openmvs_bin: Path | None,
@@ -386,21 +382,22 @@ def side_by_side(dense: Path, out: Path, presets: list[str], openmvs_bin: Path |
         reference = ws / "scene_dense.ply"
         rows.append({"method": "OpenMVS InterfaceCOLMAP + DensifyPointCloud",
                      "wall_s": time.perf_counter() - start, "cloud": reference})
+    from colmask.io.ply import read_points
+
     base = rows[-1]["wall_s"] if reference is not None else None
+    ref_points = read_points(reference) if reference is not None else None
     print(f"\nSide by side at {size} px, one run each, in this order; agreement with OpenMVS's "
           "cloud at 0.5 % of its box diagonal")
     print("| method | wall s | x OpenMVS | points | x OpenMVS | precision | recall | F |")
     print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
     for row in rows:
-        import open3d as o3d
-
-        n = len(o3d.io.read_point_cloud(str(row["cloud"])).points)
-        cells = [f"{row['wall_s']:.1f}", "", f"{n}", "", "", "", ""]
-        if reference is not None:
-            agree = agreement(row["cloud"], reference)
+        points = read_points(row["cloud"])
+        cells = [f"{row['wall_s']:.1f}", "", f"{len(points)}", "", "", "", ""]
+        if ref_points is not None:
             cells[1] = f"{row['wall_s'] / base:.2f}"
-            cells[3] = f"{n / agree['reference_points']:.2f}"
+            cells[3] = f"{len(points) / len(ref_points):.2f}"
             if row["cloud"] != reference:
+                agree = agreement(points, ref_points)
                 cells[4:] = [f"{agree[k]:.3f}" for k in ("precision", "recall", "f")]
         print(f"| {row['method']} | " + " | ".join(cells) + " |")
 
