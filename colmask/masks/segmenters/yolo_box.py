@@ -34,8 +34,8 @@ from colmask.images import ImageSequence
 from colmask.interfaces import Segmentation, Segmenter, option
 from colmask.masks.postprocess import PRESETS as POSTPROCESS_PRESETS
 
-#: Darknet's coco.names, in class-id order
-COCO_NAMES = (
+#: Darknet's coco.names, in class-id order (80; "_" stands for the space inside a name)
+_DARKNET_COCO = (
     "person bicycle car motorbike aeroplane bus train truck boat traffic_light fire_hydrant "
     "stop_sign parking_meter bench bird cat dog horse sheep cow elephant bear zebra giraffe "
     "backpack umbrella handbag tie suitcase frisbee skis snowboard sports_ball kite "
@@ -44,7 +44,8 @@ COCO_NAMES = (
     "cake chair sofa pottedplant bed diningtable toilet tvmonitor laptop mouse remote "
     "keyboard cell_phone microwave oven toaster sink refrigerator book clock vase scissors "
     "teddy_bear hair_drier toothbrush"
-).replace("_", " ").split()
+)
+COCO_NAMES = tuple(name.replace("_", " ") for name in _DARKNET_COCO.split())
 #: Ultralytics' spelling of the Darknet COCO names that differ
 ALIASES = {"motorcycle": "motorbike", "airplane": "aeroplane", "couch": "sofa",
            "potted plant": "pottedplant", "dining table": "diningtable", "tv": "tvmonitor"}
