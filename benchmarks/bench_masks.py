@@ -45,6 +45,9 @@ import tempfile
 import time
 from pathlib import Path
 
+#: the segmenter ``--suite`` runs: name and options (``--segmenter``, ``--option``)
+SUITE_SEGMENTER: dict = {"segmenter": "geometry", "segmenter_options": {}}
+
 VARIANTS = {
     "paper": ("paper", {}),
     "fast": ("fast", {}),
@@ -104,16 +107,18 @@ def speed(seq: Path, preset: str) -> dict:
 
 
 def davis(folder: Path) -> dict:
-    """The geometry segmenter's raw occluders against DAVIS objects (gt: 255 = object)."""
+    """The suite's segmenter's raw occluders against DAVIS objects (gt: 255 = object)."""
     import cv2
 
+    from colmask import plugins
     from colmask.evaluate.masks import confusion, summarize
     from colmask.images import list_images
-    from colmask.masks.segmenters.geometry.segmenter import GeometrySegmenter
 
     sequence = list_images(folder / "images")
     counts, abstained = [], 0
-    for result in GeometrySegmenter().segment(sequence):
+    segmenter = plugins.create("segmenter", SUITE_SEGMENTER["segmenter"],
+                               **SUITE_SEGMENTER["segmenter_options"])
+    for result in segmenter.segment(sequence):
         stem = Path(sequence.names[result.index]).stem
         gt = cv2.imread(str(folder / "gt" / f"{stem}.png"), cv2.IMREAD_GRAYSCALE) > 0
         counts.append(confusion(result.occluder, gt))
@@ -183,7 +188,7 @@ def score_stage(seq: Path, work: Path, ignore: Path | None) -> dict:
     from colmask.masks.generate import generate
 
     start = time.perf_counter()
-    out = generate(seq / "images", work, overwrite=True)
+    out = generate(seq / "images", work, overwrite=True, **SUITE_SEGMENTER)
     seconds = time.perf_counter() - start
     scores = evaluate(out, seq / "gt" / "masks", ignore=ignore)
     prompts = json.loads((out / "prompts.json").read_text())["images"]
@@ -257,7 +262,7 @@ def score_photos(images: Path, work: Path) -> dict:
     from colmask.masks.generate import generate
 
     start = time.perf_counter()
-    out = generate(images, work, overwrite=True)
+    out = generate(images, work, overwrite=True, **SUITE_SEGMENTER)
     prompts = json.loads((out / "prompts.json").read_text())["images"]
     return {"mIoU": None, "mRecall": None, "mPrecision": None, "masked": _masked(prompts),
             "abstained": sum(1 for p in prompts if p.get("abstained")), "images": len(prompts),
@@ -305,7 +310,13 @@ def main() -> None:
                         help="run the wider evaluation set (one split, or both) and stop")
     parser.add_argument("--seeds", default="1,2", help="held-out seeds of the crane presets")
     parser.add_argument("--only", default="", help="comma-separated substrings of case names")
+    parser.add_argument("--segmenter", default="geometry", help="--suite: the segmenter run")
+    parser.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
+                        help="--suite: the segmenter's options (repeatable), e.g. "
+                        "checkpoint=WEIGHTS/yolov3-tiny.weights for geometry-objects")
     args = parser.parse_args()
+    SUITE_SEGMENTER.update(segmenter=args.segmenter, segmenter_options=dict(
+        item.split("=", 1) for item in args.option))
     os.environ.setdefault("COLMASK_PROGRESS", "0")
     if args.suite:
         seeds = [int(s) for s in args.seeds.split(",") if s]

@@ -2,6 +2,7 @@
 
 from colmask.hookspecs import hookimpl
 from colmask.masks.segmenters.basic import FolderSegmenter, NoneSegmenter
+from colmask.masks.segmenters.geometry.objects import GeometryObjectsSegmenter
 from colmask.masks.segmenters.geometry.segmenter import GeometrySegmenter
 from colmask.masks.segmenters.yolo_box import YoloBoxSegmenter
 
@@ -11,4 +12,5 @@ def register_segmenters(register):
     register(NoneSegmenter)
     register(FolderSegmenter)
     register(GeometrySegmenter)
+    register(GeometryObjectsSegmenter)
     register(YoloBoxSegmenter)

@@ -1,0 +1,247 @@
+"""``geometry-objects``: the ``geometry`` segmenter with a detector's help on movable objects.
+
+The geometry cues find a moving object where it has texture and moves off the scene's
+motion; a cow's flat flank, a person's plain clothes give them nothing, so on real
+footage their masks are scatters of an object's textured parts (docs/masks.md,
+"Detector-assisted object completion"). A box detector (YOLOv3-tiny COCO, the weights
+``benchmarks/get_yolov3_tiny.sh`` fetches; any ``yolo-box`` checkpoint) says where the
+objects are. Per image:
+
+1. the detector's boxes of movable COCO classes (:data:`MOVABLE`) at ``conf`` or above;
+2. a box is **accepted** when the geometry mask covers at least ``support`` of it: the
+   cues saw something move there, so a parked car or a statue stays out. A box that
+   overlaps (IoU > ``track_iou``) a box accepted in the previous image is accepted too,
+   so an image where the cues saw little, or abstained, keeps a tracked object;
+3. GrabCut in each accepted box (the box probably object, a margin around it surely
+   not) adds the object's pixels to the mask. Nothing is taken away: an occluder that no
+   detector knows (a crane hook) keeps its geometry mask.
+
+By default the masks are a union, so the detector can only add. With ``exclusive``, an
+image with an accepted object keeps only the geometry regions that touch its boxes (for
+footage whose occluders are all movable objects: a crane hook no detector knows would be
+dropped beside a detected truck). It needs weights, so it is not the default;
+``colmask masks IMAGES -o OUT --segmenter geometry-objects --checkpoint W``.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from colmask.errors import ColmaskError
+from colmask.images import ImageSequence
+from colmask.interfaces import Segmentation, option
+from colmask.masks.segmenters.geometry.segmenter import GeometrySegmenter
+from colmask.masks.segmenters.yolo_box import YoloBoxSegmenter
+
+#: COCO classes that move through a scene (people, vehicles, animals, what they ride)
+MOVABLE = ("person", "bicycle", "car", "motorbike", "bus", "train", "truck", "boat", "bird",
+           "cat", "dog", "horse", "sheep", "cow", "elephant", "bear", "zebra", "giraffe",
+           "skis", "snowboard", "kite", "skateboard", "surfboard")
+
+
+def box_iou(a: np.ndarray, b: np.ndarray) -> float:
+    """IoU of two (x0, y0, x1, y1) boxes."""
+    w = min(a[2], b[2]) - max(a[0], b[0])
+    h = min(a[3], b[3]) - max(a[1], b[1])
+    inter = max(0.0, w) * max(0.0, h)
+    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
+    return float(inter / union) if union > 0 else 0.0
+
+
+def box_support(mask: np.ndarray, box: np.ndarray) -> float:
+    """The share of ``box`` (x0, y0, x1, y1 px) that ``mask`` [H x W] bool covers."""
+    h, w = mask.shape
+    x0, y0 = max(0, int(np.floor(box[0]))), max(0, int(np.floor(box[1])))
+    x1, y1 = min(w, int(np.ceil(box[2]))), min(h, int(np.ceil(box[3])))
+    if x1 <= x0 or y1 <= y0:
+        return 0.0
+    return float(mask[y0:y1, x0:x1].mean())
+
+
+def accept_boxes(boxes: np.ndarray, mask: np.ndarray, previous: list[np.ndarray],
+                 support: float, track_iou: float) -> list[tuple[int, float, bool]]:
+    """(index, support, tracked) for each of ``boxes`` [B x 4] that the geometry ``mask``
+    supports (covers at least ``support`` of it) or that continues one of ``previous``
+    (IoU above ``track_iou``)."""
+    accepted = []
+    for i, box in enumerate(np.asarray(boxes, np.float64).reshape(-1, 4)):
+        share = box_support(mask, box)
+        tracked = share < support and any(box_iou(box, p) > track_iou for p in previous)
+        if share >= support or tracked:
+            accepted.append((i, share, tracked))
+    return accepted
+
+
+def touching(mask: np.ndarray, boxes: list[np.ndarray]) -> np.ndarray:
+    """The connected regions (8-connected) of ``mask`` [H x W] bool that overlap any of
+    ``boxes`` (x0, y0, x1, y1 px), whole."""
+    n, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
+    keep = np.zeros(n, bool)
+    h, w = mask.shape
+    for x0, y0, x1, y1 in boxes:
+        c0, r0 = max(0, int(np.floor(x0))), max(0, int(np.floor(y0)))
+        c1, r1 = min(w, int(np.ceil(x1))), min(h, int(np.ceil(y1)))
+        keep[np.unique(labels[r0:r1, c0:c1])] = True
+    keep[0] = False
+    return keep[labels]
+
+
+def complete_in_box(image: np.ndarray, box: np.ndarray, max_side: int,
+                    iterations: int = 3) -> np.ndarray | None:
+    """[H x W] bool: the object GrabCut finds in ``box`` of ``image`` [H x W x 3] uint8
+    (None: no colour model could be fitted).
+
+    GrabCut's own box prior: inside the box probably object, a margin of 10 % of the box
+    (8 px at least) around it surely background, the colours the object is told apart
+    from. (Marking only the box's centre and the geometry's pixels as probable object,
+    tried first, left GrabCut shrinking to the seeds in half the frames of DAVIS cows,
+    tuning split: 0.50 against 0.81 mean IoU.) The caller adds the result to the
+    geometry's mask. The crop runs at most ``max_side`` px on the
+    image's longer side (GrabCut's cost grows with the area)."""
+    h, w = image.shape[:2]
+    x0, y0, x1, y1 = box
+    bw, bh = x1 - x0, y1 - y0
+    cx0, cy0 = int(max(0, x0 - 0.1 * bw - 8)), int(max(0, y0 - 0.1 * bh - 8))
+    cx1, cy1 = int(min(w, x1 + 0.1 * bw + 8)), int(min(h, y1 + 0.1 * bh + 8))
+    bx0, by0 = int(max(0, x0)) - cx0, int(max(0, y0)) - cy0
+    bx1, by1 = int(min(w, x1)) - cx0, int(min(h, y1)) - cy0
+    if bx1 - bx0 < 4 or by1 - by0 < 4:
+        return None
+    labels = np.full((cy1 - cy0, cx1 - cx0), cv2.GC_BGD, np.uint8)
+    labels[by0:by1, bx0:bx1] = cv2.GC_PR_FGD
+    if (labels == cv2.GC_BGD).sum() < 50:
+        return None  # the box fills the image: nothing to learn the background from
+    crop = np.ascontiguousarray(image[cy0:cy1, cx0:cx1])
+    scale = min(1.0, max_side / max(h, w))
+    size = labels.shape[1], labels.shape[0]
+    if scale < 1.0:
+        small = (max(1, round(size[0] * scale)), max(1, round(size[1] * scale)))
+        crop = cv2.resize(crop, small, interpolation=cv2.INTER_AREA)
+        labels = cv2.resize(labels, small, interpolation=cv2.INTER_NEAREST)
+    cv2.setRNGSeed(0)  # GrabCut's k-means: the same mask whatever ran before
+    try:
+        cv2.grabCut(crop, labels, None, np.zeros((1, 65), np.float64),
+                    np.zeros((1, 65), np.float64), iterations, cv2.GC_INIT_WITH_MASK)
+    except cv2.error:
+        return None  # a degenerate colour model (too few pixels of a class)
+    found = ((labels == cv2.GC_FGD) | (labels == cv2.GC_PR_FGD)).astype(np.uint8)
+    if scale < 1.0:
+        found = cv2.resize(found, size, interpolation=cv2.INTER_NEAREST)
+    out = np.zeros((h, w), bool)
+    out[cy0:cy1, cx0:cx1] = found > 0
+    return out
+
+
+class GeometryObjectsSegmenter(GeometrySegmenter):
+    """``geometry``, plus GrabCut completion of the movable objects a box detector finds
+    where the geometry saw motion (local detector weights)."""
+
+    name = "geometry-objects"
+    description = ("geometry + a box detector's movable objects completed by GrabCut where "
+                   "the cues saw motion (local YOLO weights)")
+
+    @dataclass(frozen=True, kw_only=True)
+    class Options(GeometrySegmenter.Options):
+        checkpoint: Path | None = option(
+            None, "local detector weights, as yolo-box's: .weights (with config=) or .onnx "
+            "(required)")
+        config: Path | None = option(
+            None, "Darknet .cfg (default: <checkpoint stem>.cfg beside it)")
+        conf: float = option(0.2, "detector confidence a box needs")
+        nms: float = option(0.5, "the detector's per-class NMS IoU")
+        support: float = option(
+            0.05, "share of a box the geometry mask must cover for it to be accepted")
+        track_iou: float = option(
+            0.5, "IoU with a box accepted in the previous image that accepts a box too")
+        object_size: int = option(
+            640, "longest side of the image at which GrabCut runs in its boxes", unit="px")
+        device: str | None = option(None, "the detector's device: cpu / cuda")
+        exclusive: bool = option(
+            False, "in an image with an accepted object, drop the geometry regions that touch "
+            "none of its boxes: for footage whose occluders are all movable objects, not "
+            "for a rig or a hook")
+
+    def __init__(self, options: Options | None = None, /, **overrides: Any) -> None:
+        super().__init__(options, **overrides)
+        o = self.options
+        if o.checkpoint is None:
+            raise ColmaskError(
+                "geometry-objects needs local detector weights: --checkpoint "
+                "NET.weights [--option config=NET.cfg] or NET.onnx (benchmarks/"
+                "get_yolov3_tiny.sh fetches YOLOv3-tiny COCO); colmask never downloads "
+                "weights")
+        if Path(o.checkpoint).suffix.lower() == ".pt":
+            raise ColmaskError("geometry-objects runs .weights or .onnx detectors; a .pt "
+                               "checkpoint needs the yolo-box-ultralytics plugin")
+        if not 0.0 <= o.support <= 1.0 or not 0.0 <= o.track_iou <= 1.0:
+            raise ColmaskError(
+                f"support and track_iou must be in [0, 1], got {o.support} and {o.track_iou}")
+        if int(o.object_size) < 32:
+            raise ColmaskError(f"object_size must be at least 32 px, got {o.object_size}")
+        self.detector = YoloBoxSegmenter(checkpoint=o.checkpoint, config=o.config,
+                                         conf=o.conf, iou=o.nms, device=o.device)
+        self.objects: Counter[str] = Counter()
+
+    def _movable(self) -> np.ndarray:
+        names = [n.lower() for n in self.detector.names]
+        return np.array([n in MOVABLE for n in names], bool)
+
+    def segment(self, sequence: ImageSequence) -> Iterator[Segmentation]:
+        o = self.options
+        self.objects = Counter()
+        previous: list[np.ndarray] = []
+        start = getattr(sequence, "start", 0)
+        for result in super().segment(sequence):
+            image = sequence.read(result.index - start)
+            boxes, scores, classes = self.detector.detect(image)
+            movable = self._movable()
+            keep = movable[classes] if len(classes) else np.zeros(0, bool)
+            boxes, scores, classes = boxes[keep], scores[keep], classes[keep]
+            accepted = accept_boxes(boxes, result.occluder, previous, o.support, o.track_iou)
+            previous = [boxes[i] for i, _, _ in accepted]
+            before = result.occluder
+            if o.exclusive and accepted:
+                before = touching(before, [boxes[i] for i, _, _ in accepted])
+            grown = before.copy()
+            info = []
+            for i, share, tracked in accepted:
+                box = boxes[i].astype(np.float64)
+                found = complete_in_box(image, box, int(o.object_size))
+                if found is not None:
+                    grown |= found
+                info.append({"class": self.detector.names[int(classes[i])],
+                             "score": round(float(scores[i]), 3),
+                             "box": [round(v, 1) for v in box.tolist()],
+                             "support": round(share, 3), "tracked": tracked,
+                             "completed": found is not None})
+            added, removed = grown & ~result.occluder, result.occluder & ~grown
+            if result.probability is not None:  # not calibrated where the detector decided
+                p = np.where(added, np.maximum(result.probability, 0.75), result.probability)
+                result.probability = np.where(removed, np.minimum(p, 0.25), p).astype(
+                    np.float32)
+            result.occluder = grown
+            result.info["objects"] = info
+            self.objects["images"] += 1
+            self.objects["images_with_objects"] += bool(info)
+            self.objects["boxes"] += len(info)
+            self.objects["tracked"] += sum(b["tracked"] for b in info)
+            self.objects["added_px"] += int(added.sum())
+            self.objects["removed_px"] += int(removed.sum())
+            yield result
+
+    def report(self) -> dict[str, Any]:
+        return {**super().report(), "objects": dict(self.objects)}
+
+    def merge_reports(self, reports: list[dict[str, Any]],
+                      sequence: ImageSequence) -> dict[str, Any]:
+        self.objects = Counter()
+        for part in reports:
+            self.objects.update(part.get("objects", {}))
+        return super().merge_reports(reports, sequence)
