@@ -427,3 +427,68 @@ def test_masked_pixels_are_never_fused_under_the_default(exact, tmp_path):
     occ = {v["name"]: v["occ"] for v in gt["views"]}
     hits = [occ[names[i]][y, x] for i, (x, y) in zip(image_of, xy, strict=True)]
     assert len(hits) > 0 and not any(hits)
+
+
+def test_speckles_are_the_small_segments_at_any_map_size():
+    """A plane's large smooth segment stays, a ramp of 1 % per px too; an isolated blob of
+    another depth and a lone pixel go; the size is given at a 640 px longest side and
+    scales with the map's area."""
+    from colmask.dense.fusion import speckles
+
+    depth = np.full((480, 640), 10.0, np.float32)
+    depth[:, 400:] = 10.0 * 1.01 ** np.arange(240)[None, :]  # a slanted surface
+    depth[100:110, 100:110] = 5.0  # 100 px at another depth
+    depth[300, 300] = 20.0
+    depth[400:420, 40:60] = 0.0  # a hole is no segment
+    drop = speckles(depth, size=150, step=0.02)
+    expected = np.zeros_like(drop)
+    expected[100:110, 100:110] = True
+    expected[300, 300] = True
+    assert (drop == expected).all()
+    assert not speckles(depth, size=80, step=0.02)[100:110, 100:110].any()  # 100 px >= 80
+    # the same scene at twice the size: the blob is 400 px, the sizes 4 x as many px
+    big = toy.cv2.resize(depth, (1280, 960), interpolation=toy.cv2.INTER_NEAREST)
+    assert speckles(big, size=150, step=0.02)[200:220, 200:220].all()
+    assert not speckles(big, size=80, step=0.02)[200:220, 200:220].any()
+    assert not speckles(depth, size=0, step=0.02).any()
+
+
+def test_a_speckle_neither_fuses_nor_supports_unless_the_masks_mark_an_occluder(exact,
+                                                                                tmp_path):
+    """An island of right depths cut off from the rest of view 0's map fuses without the
+    filter; with it, it gives no point; masks with an occluder turn the filter off."""
+    import shutil
+
+    from colmask.dense.fusion import reference_path
+
+    root, gt = exact
+    ws = tmp_path / "ws"
+    shutil.copytree(root, ws)
+    view = gt["views"][0]
+    depth = view["depth"].copy()
+    island = np.zeros(depth.shape, bool)
+    island[30:35, 40:45] = True  # 25 px
+    depth[20:45, 30:55] = np.where(island[20:45, 30:55], depth[20:45, 30:55], 0)
+    write_array(depth_map_path(ws, view["name"]), depth.astype(np.float32))
+
+    def fused_from_island(out, options, masks=None):
+        fuse(ws, out, masks_dir=masks, options=options)
+        with np.load(reference_path(out)) as refs:
+            names = [str(n) for n in refs["names"]]
+            mine = refs["image"] == names.index(view["name"])
+            xy = refs["xy"][mine]
+        return int(island[xy[:, 1], xy[:, 0]].sum()), _report(out)["speckles"]
+
+    # 2000 px at 640 px is 45 px of this 96 x 72 map: the island is a speckle
+    kept, off = fused_from_island(tmp_path / "a" / "off.ply", FusionOptions())
+    dropped, on = fused_from_island(tmp_path / "b" / "on.ply",
+                                    FusionOptions(speckle_size=2000))
+    assert kept > 15 and dropped == 0
+    assert off["size"] == 0 and on["size"] == 2000 and on["why"] == "no masks"
+    assert 0 < on["removed_share"] < 0.05
+    _, masked = fused_from_island(tmp_path / "c" / "masked.ply",
+                                  FusionOptions(speckle_size=2000), masks=ws / "masks")
+    assert masked["size"] == 0 and "mark occluders" in masked["why"]
+    assert PRESETS["default"].speckle_size > 0 and PRESETS["paper"].speckle_size == 0
+    with pytest.raises(ColmaskError, match="speckle_step"):
+        fuse(ws, tmp_path / "d" / "bad.ply", options=FusionOptions(speckle_step=0))

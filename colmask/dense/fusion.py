@@ -83,28 +83,60 @@ class FusionOptions:
     # point and normal: the mean over the reference and its supporting sources (ACMM);
     # False: the reference pixel's own (APD-MVS, the paper's)
     average: bool = False
+    # px at a 640 px longest side, scaled with the map's area: a depth-map segment smaller
+    # than this (speckles) gives no point and supports none (OpenMVS's nSpeckleSize; 0 =
+    # off); off where the masks mark an occluder (docs/dense.md, "Speckles")
+    speckle_size: float = 0.0
+    speckle_step: float = 0.02  # relative depth: neighbours closer than this are one segment
 
 
 #: ``paper`` is Table A1 (its dynamic thresholds always, APD-MVS's points); ``default`` and
-#: ``fast`` (fewer sources) choose the thresholds from the maps and average each point over
-#: its supporting pixels (docs/dense.md, "Averaged points")
+#: ``fast`` (fewer sources) choose the thresholds from the maps, average each point over
+#: its supporting pixels (docs/dense.md, "Averaged points") and leave the speckles out
 PRESETS = {
     "paper": FusionOptions(dynamic=True),
-    "default": FusionOptions(average=True),
-    "fast": FusionOptions(num_sources=6, average=True),
+    "default": FusionOptions(average=True, speckle_size=64.0),
+    "fast": FusionOptions(num_sources=6, average=True, speckle_size=64.0),
 }
+
+#: px: a speckle size is given at a map whose longest side is this; it scales with the area
+SPECKLE_SIDE = 640
+
+
+def speckles(depth: np.ndarray, size: float, step: float) -> np.ndarray:
+    """[H x W] bool: the pixels of ``depth`` [H x W] (0 = none) that lie in a segment of
+    fewer than ``size`` px (given at a ``SPECKLE_SIDE`` px longest side, scaled with the
+    map's area). 4-connected neighbours whose log depths, quantised in steps of ``step``,
+    are at most one step apart are one segment (about ``step`` relative depth apart).
+
+    A surface gives large smooth segments, unreliable matches (sky, glare, a shadow's edge)
+    small isolated ones; OpenMVS removes them from its depth maps too (``RemoveSmallSegments``,
+    ``nSpeckleSize`` 100 px)."""
+    ok = depth > 0
+    if size <= 0 or not ok.any():
+        return np.zeros(depth.shape, bool)
+    area = size * (max(depth.shape) / SPECKLE_SIDE) ** 2
+    logs = np.log(depth[ok].astype(np.float64))
+    q = np.zeros(depth.shape, np.int16)
+    q[ok] = np.clip(np.round((logs - logs.min()) / step) + 1, 1, np.iinfo(np.int16).max)
+    cv2.filterSpeckles(q, 0, max(1, int(round(area))), 1)
+    return ok & (q == 0)
 
 
 class _Maps:
     """One view's maps at depth-map resolution, in world terms where fusion needs them."""
 
     def __init__(self, ws, view: View, masks: DenseMasks | None, kind: str,
-                 near_occluder: float = 0.0) -> None:
+                 near_occluder: float = 0.0, speckle: tuple[float, float] = (0.0, 0.02)
+                 ) -> None:
         self.view, self._ws = view, ws
         self._rgb: np.ndarray | None = None
         self.depth = read_array(depth_map_path(ws.root, view.name, kind))
         # +inf passes every `depth > 0` below: a non-finite depth is no depth, as 0 is
         self.depth[~np.isfinite(self.depth)] = 0.0
+        drop = speckles(self.depth, *speckle)
+        self.depth[drop] = 0.0
+        self.speckle_px, self.depth_px = int(drop.sum()), int(np.count_nonzero(self.depth))
         h, w = self.depth.shape
         normal = read_array(normal_map_path(ws.root, view.name, kind))
         if normal.shape != (h, w, 3):
@@ -250,7 +282,12 @@ class _Inputs:
         if o.near_occluder < 0 or o.near_occluder_consistent < 1:
             raise ColmaskError("--near-occluder needs 0 or more px and "
                                "--near-occluder-consistent 1 or more views")
+        if o.speckle_size < 0 or o.speckle_step <= 0:
+            raise ColmaskError(f"speckle_size needs 0 or more px and speckle_step more than "
+                               f"0, got {o.speckle_size} and {o.speckle_step}")
         self.masks = DenseMasks(ws, masks_dir, margin) if masks_dir is not None else None
+        self.speckle, self.speckle_report = _speckle_rule(o, self.masks)
+        self._speckle_px: dict[int, tuple[int, int]] = {}  # view: (speckle px, depth px)
         self.have = [v for v in ws.views
                      if depth_map_path(workspace, v.name, o.input_type).is_file()]
         self.missing = [v.name for v in ws.views if v not in self.have]
@@ -274,11 +311,38 @@ class _Inputs:
         if view.index in cache:
             cache.move_to_end(view.index)
             return cache[view.index]
-        m = _Maps(self.ws, view, self.masks, self._o.input_type, self._o.near_occluder)
+        m = _Maps(self.ws, view, self.masks, self._o.input_type, self._o.near_occluder,
+                  self.speckle)
+        self._speckle_px[view.index] = (m.speckle_px, m.depth_px)
         cache[view.index] = m
         while len(cache) > self._o.map_cache:
             cache.popitem(last=False)
         return m
+
+
+    def speckles(self) -> dict:
+        """fuse_report's ``speckles``: the rule's decision and the share of the maps' depths
+        it removed."""
+        removed = sum(r for r, _ in self._speckle_px.values())
+        kept = sum(k for _, k in self._speckle_px.values())
+        return {**self.speckle_report,
+                "removed_share": round(removed / max(removed + kept, 1), 4)}
+
+
+def _speckle_rule(o: FusionOptions, masks: DenseMasks | None) -> tuple[tuple, dict]:
+    """(size, step) the maps are read with, and why: ``speckle_size`` unless the masks
+    mark an occluder in any image, where the maps come from the stricter cost cut of the
+    ``default`` depth preset and the filter cost the crane's F1 (docs/dense.md, "Speckles")."""
+    if o.speckle_size <= 0:
+        return (0.0, o.speckle_step), {"size": 0.0, "step": o.speckle_step, "why": "off"}
+    found = masks.occluder_image() if masks is not None else None
+    if found is not None:
+        return (0.0, o.speckle_step), {
+            "size": 0.0, "step": o.speckle_step,
+            "why": f"the masks mark occluders ({found} and maybe others): no speckle filter"}
+    why = "no mask marks an occluder" if masks is not None else "no masks"
+    return (o.speckle_size, o.speckle_step), {"size": o.speckle_size, "step": o.speckle_step,
+                                              "why": why}
 
 
 def _survey(inputs: _Inputs, o: FusionOptions) -> dict:
@@ -447,6 +511,7 @@ def fuse(
         "missing_depth_maps": missing,
         "consistency": _consistency(tally, term_sums),
         "dynamic": chosen,
+        "speckles": inputs.speckles(),
         "options": dataclasses.asdict(o),
         "per_image": per_image,
         "cloud": str(out_ply),
