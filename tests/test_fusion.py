@@ -433,7 +433,7 @@ def test_speckles_are_the_small_segments_at_any_map_size():
     """A plane's large smooth segment stays, a ramp of 1 % per px too; an isolated blob of
     another depth and a lone pixel go; the size is given at a 640 px longest side and
     scales with the map's area."""
-    from colmask.dense.fusion import speckles
+    from colmask.dense.speckles import speckles
 
     depth = np.full((480, 640), 10.0, np.float32)
     depth[:, 400:] = 10.0 * 1.01 ** np.arange(240)[None, :]  # a slanted surface
