@@ -1,6 +1,7 @@
 """Occluder-mask benchmark of the ``geometry`` segmenter (docs/benchmarks.md).
 
     python benchmarks/bench_masks.py --suite tune|held-out|all [--data DIR] [--only NAME,...]
+        [--segmenter NAME --option KEY=VALUE ...]
     python benchmarks/bench_masks.py [--data DIR] [--datasets crane-easy,crane-hard,crane-traffic]
 
 ``--suite`` runs the wider evaluation set (docs/masks.md, "The evaluation set") and prints
