@@ -122,6 +122,7 @@ def test_the_cow_s_flat_flank_is_completed_on_real_footage(cows, yolov3_tiny, tm
     assert before < 0.3 and after > 0.65  # measured 0.211 -> 0.760
     for r, m in zip(results, plain, strict=True):
         assert (r.occluder | m).sum() == r.occluder.sum()  # it only adds
+        assert (r.probability[r.occluder & ~m] >= 0.75).all()  # --soft: added, likely
     assert all(b["class"] == "cow" for r in results for b in r.info["objects"])
     report = segmenter.report()["objects"]
     assert report["images"] == 12 and report["images_with_objects"] >= 10  # measured 12
