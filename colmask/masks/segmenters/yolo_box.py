@@ -52,19 +52,28 @@ ALIASES = {"motorcycle": "motorbike", "airplane": "aeroplane", "couch": "sofa",
 ULTRALYTICS = "yolo-box-ultralytics"  # the plugin's segmenter that runs .pt weights
 
 
+def box_window(box, shape: tuple[int, int]) -> tuple[slice, slice] | None:
+    """(rows, columns) of the pixels a (x0, y0, x1, y1) px box touches, clipped to an image
+    of ``shape`` (pixel i spans [i, i + 1)); None when the box misses the image."""
+    height, width = shape
+    c0, r0 = max(0, math.floor(box[0])), max(0, math.floor(box[1]))
+    c1, r1 = min(width, math.ceil(box[2])), min(height, math.ceil(box[3]))
+    if c1 <= c0 or r1 <= r0:
+        return None
+    return slice(r0, r1), slice(c0, c1)
+
+
 def fill_boxes(boxes_xyxy: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     """[H x W] bool with every (x0, y0, x1, y1) px box filled, covering each touched pixel.
 
     Box corners are continuous coordinates (pixel i spans [i, i + 1)); a box is
     clipped to the image.
     """
-    height, width = shape
     mask = np.zeros(shape, bool)
-    for x0, y0, x1, y1 in np.asarray(boxes_xyxy, np.float64).reshape(-1, 4):
-        c0, r0 = max(0, math.floor(x0)), max(0, math.floor(y0))
-        c1, r1 = min(width, math.ceil(x1)), min(height, math.ceil(y1))
-        if c1 > c0 and r1 > r0:
-            mask[r0:r1, c0:c1] = True
+    for box in np.asarray(boxes_xyxy, np.float64).reshape(-1, 4):
+        window = box_window(box, shape)
+        if window is not None:
+            mask[window] = True
     return mask
 
 

@@ -38,7 +38,7 @@ from colmask.errors import ColmaskError
 from colmask.images import ImageSequence
 from colmask.interfaces import Segmentation, option
 from colmask.masks.segmenters.geometry.segmenter import GeometrySegmenter
-from colmask.masks.segmenters.yolo_box import YoloBoxSegmenter
+from colmask.masks.segmenters.yolo_box import YoloBoxSegmenter, box_window
 
 #: COCO classes that move through a scene (people, vehicles, animals, what they ride)
 MOVABLE = ("person", "bicycle", "car", "motorbike", "bus", "train", "truck", "boat", "bird",
@@ -57,12 +57,8 @@ def box_iou(a: np.ndarray, b: np.ndarray) -> float:
 
 def box_support(mask: np.ndarray, box: np.ndarray) -> float:
     """The share of ``box`` (x0, y0, x1, y1 px) that ``mask`` [H x W] bool covers."""
-    h, w = mask.shape
-    x0, y0 = max(0, int(np.floor(box[0]))), max(0, int(np.floor(box[1])))
-    x1, y1 = min(w, int(np.ceil(box[2]))), min(h, int(np.ceil(box[3])))
-    if x1 <= x0 or y1 <= y0:
-        return 0.0
-    return float(mask[y0:y1, x0:x1].mean())
+    window = box_window(box, mask.shape)
+    return 0.0 if window is None else float(mask[window].mean())
 
 
 def accept_boxes(boxes: np.ndarray, mask: np.ndarray, previous: list[np.ndarray],
@@ -84,11 +80,10 @@ def touching(mask: np.ndarray, boxes: list[np.ndarray]) -> np.ndarray:
     ``boxes`` (x0, y0, x1, y1 px), whole."""
     n, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
     keep = np.zeros(n, bool)
-    h, w = mask.shape
-    for x0, y0, x1, y1 in boxes:
-        c0, r0 = max(0, int(np.floor(x0))), max(0, int(np.floor(y0)))
-        c1, r1 = min(w, int(np.ceil(x1))), min(h, int(np.ceil(y1)))
-        keep[np.unique(labels[r0:r1, c0:c1])] = True
+    for box in boxes:
+        window = box_window(box, mask.shape)
+        if window is not None:
+            keep[np.unique(labels[window])] = True
     keep[0] = False
     return keep[labels]
 
