@@ -13,6 +13,7 @@ import pytest
 from colmask.errors import ColmaskError
 from colmask.images import list_images
 from colmask.masks.generate import generate
+from colmask.masks.segmenters.geometry import cues, temporal
 from colmask.masks.segmenters.geometry.objects import (
     GeometryObjectsSegmenter,
     accept_boxes,
@@ -94,6 +95,10 @@ def test_bad_thresholds_are_refused(yolov3_tiny):
         GeometryObjectsSegmenter(checkpoint=weights, support=1.5)
     with pytest.raises(ColmaskError, match="object_size"):
         GeometryObjectsSegmenter(checkpoint=weights, object_size=8)
+    with pytest.raises(ColmaskError, match="temporal_radius"):
+        GeometryObjectsSegmenter(checkpoint=weights, temporal_radius=-1)
+    with pytest.raises(ColmaskError, match="temporal_share"):
+        GeometryObjectsSegmenter(checkpoint=weights, temporal_share=0.0)
 
 
 @pytest.fixture(scope="module")
@@ -114,12 +119,19 @@ def test_the_cow_s_flat_flank_is_completed_on_real_footage(cows, yolov3_tiny, tm
                         cv2.IMREAD_GRAYSCALE) > 0 for name in sequence.names]
     plain = [r.occluder for r in GeometrySegmenter().segment(sequence)]
     segmenter = GeometryObjectsSegmenter(checkpoint=yolov3_tiny / "yolov3-tiny.weights",
-                                         device="cpu")
+                                         device="cpu", temporal_radius=0)
     results = list(segmenter.segment(sequence))
     assert [r.index for r in results] == list(range(12))
     before = np.mean([_iou(m, t) for m, t in zip(plain, truth, strict=True)])
     after = np.mean([_iou(r.occluder, t) for r, t in zip(results, truth, strict=True)])
     assert before < 0.3 and after > 0.65  # measured 0.211 -> 0.760
+    # the temporal vote over the same masks (the default) improves them: measured 0.760 -> 0.801
+    greys = [cv2.resize(cv2.cvtColor(sequence.read(i), cv2.COLOR_RGB2GRAY), (640, 360),
+                        interpolation=cv2.INTER_AREA) for i in range(12)]
+    boxes = [np.array([b["box"] for b in r.info["objects"]]).reshape(-1, 4) for r in results]
+    voted = temporal.vote(zip([dataclasses.replace(r, info={}) for r in results], greys, boxes,
+                              strict=True), 4, 0.5, cues.FlowField())
+    assert np.mean([_iou(r.occluder, t) for r, t in zip(voted, truth, strict=True)]) > after + 0.02
     for r, m in zip(results, plain, strict=True):
         assert (r.occluder | m).sum() == r.occluder.sum()  # it only adds
         assert (r.probability[r.occluder & ~m] >= 0.75).all()  # --soft: added, likely
@@ -144,6 +156,11 @@ def test_the_mask_stage_records_each_image_s_objects(cows, yolov3_tiny, tmp_path
         objects[0])
     assert record["objects"]["images"] == 8
     assert record["objects"]["boxes"] == len(objects)
+    # the temporal vote (on by default) says per image what it changed, and in sum
+    assert all(p["temporal"]["votes"] == 5 for p in (prompts[0], prompts[-1]))
+    assert all(p["temporal"]["votes"] == 8 for p in prompts[3:5])
+    assert record["objects"]["temporal_added_px"] == sum(p["temporal"]["added_px"]
+                                                         for p in prompts)
 
 
 def test_exclusive_keeps_only_the_regions_that_touch_an_accepted_box():

@@ -14,7 +14,12 @@ objects are. Per image:
    so an image where the cues saw little, or abstained, keeps a tracked object;
 3. GrabCut in each accepted box (the box probably object, a margin around it surely
    not) adds the object's pixels to the mask. Nothing is taken away: an occluder that no
-   detector knows (a crane hook) keeps its geometry mask.
+   detector knows (a crane hook) keeps its geometry mask;
+4. the temporal vote (:mod:`.temporal`): near the boxes accepted in the window, the masks
+   of ``temporal_radius`` images on each side, carried along the optical flow, and this
+   image's own decide each pixel, so an image whose object went unseen takes its
+   neighbours' and a one-image false positive goes. Away from them (a hook, a cable) the
+   mask stays the geometry's.
 
 By default the masks are a union, so the detector can only add. With ``exclusive``, an
 image with an accepted object keeps only the geometry regions that touch its boxes (for
@@ -37,6 +42,7 @@ import numpy as np
 from colmask.errors import ColmaskError
 from colmask.images import ImageSequence
 from colmask.interfaces import Segmentation, option
+from colmask.masks.segmenters.geometry import temporal
 from colmask.masks.segmenters.geometry.segmenter import GeometrySegmenter
 from colmask.masks.segmenters.yolo_box import YoloBoxSegmenter, box_window
 
@@ -162,6 +168,11 @@ class GeometryObjectsSegmenter(GeometrySegmenter):
             False, "in an image with an accepted object, drop the geometry regions that touch "
             "none of its boxes: for footage whose occluders are all movable objects, not "
             "for a rig or a hook")
+        temporal_radius: int = option(
+            4, "images on each side whose masks, carried along the optical flow, vote on an "
+            "image's mask (0: no vote)", unit="images")
+        temporal_share: float = option(
+            0.5, "share of the temporal votes a pixel needs to be occluder")
 
     def __init__(self, options: Options | None = None, /, **overrides: Any) -> None:
         super().__init__(options, **overrides)
@@ -178,6 +189,10 @@ class GeometryObjectsSegmenter(GeometrySegmenter):
         if not 0.0 <= o.support <= 1.0 or not 0.0 <= o.track_iou <= 1.0:
             raise ColmaskError(
                 f"support and track_iou must be in [0, 1], got {o.support} and {o.track_iou}")
+        if int(o.temporal_radius) < 0 or not 0.0 < o.temporal_share <= 1.0:
+            raise ColmaskError(
+                f"temporal_radius must be 0 or more and temporal_share in (0, 1], got "
+                f"{o.temporal_radius} and {o.temporal_share}")
         if int(o.object_size) < 32:
             raise ColmaskError(f"object_size must be at least 32 px, got {o.object_size}")
         self.detector = YoloBoxSegmenter(checkpoint=o.checkpoint, config=o.config,
@@ -191,6 +206,23 @@ class GeometryObjectsSegmenter(GeometrySegmenter):
     def segment(self, sequence: ImageSequence) -> Iterator[Segmentation]:
         o = self.options
         self.objects = Counter()
+        completed = self._completed(sequence)
+        if int(o.temporal_radius) > 0:
+            results = temporal.vote(completed, int(o.temporal_radius), o.temporal_share,
+                                    lambda a, b: self._flow(a, b))  # made as it starts
+        else:
+            results = (result for result, _, _ in completed)
+        for result in results:
+            change = result.info.get("temporal", {})
+            self.objects["temporal_added_px"] += change.get("added_px", 0)
+            self.objects["temporal_removed_px"] += change.get("removed_px", 0)
+            yield result
+
+    def _completed(self, sequence: ImageSequence
+                   ) -> Iterator[tuple[Segmentation, np.ndarray, np.ndarray]]:
+        """Each image's geometry mask with its accepted objects completed, the image in
+        working-size grey and the accepted boxes [B x 4] px (for the temporal vote)."""
+        o = self.options
         previous: list[np.ndarray] = []
         start = getattr(sequence, "start", 0)
         for result in super().segment(sequence):
@@ -229,7 +261,9 @@ class GeometryObjectsSegmenter(GeometrySegmenter):
             self.objects["tracked"] += sum(b["tracked"] for b in info)
             self.objects["added_px"] += int(added.sum())
             self.objects["removed_px"] += int(removed.sum())
-            yield result
+            grey = cv2.cvtColor(cv2.resize(image, self._work, interpolation=cv2.INTER_AREA),
+                                cv2.COLOR_RGB2GRAY)
+            yield result, grey, np.array([boxes[i] for i, _, _ in accepted]).reshape(-1, 4)
 
     def report(self) -> dict[str, Any]:
         return {**super().report(), "objects": dict(self.objects)}

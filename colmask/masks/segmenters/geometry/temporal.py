@@ -1,0 +1,114 @@
+"""The temporal vote: an object that moves on its own persists in the neighbouring images.
+
+Per image, the occluder masks of up to ``radius`` images on each side are carried into
+it along the optical flow (DIS, at the segmenter's working size: the mask of image u
+sampled where this image's pixels go in u) and averaged with its own; a pixel is
+occluder where at least ``share`` of the votes say so. A frame where the cues abstained
+or a box went undetected takes its neighbours' object; a false positive of one frame,
+which its neighbours do not repeat, goes. An image the cues abstained on does not vote
+(its empty mask means "not judged", not "nothing here").
+
+The flow follows the scene's texture and a mover's, not a thin cable over the ground or a
+hook that rides with the camera: voting everywhere cost a crane render a sixth of its
+occluder mIoU (crane-traffic seed 0: 0.695 -> 0.576 at radius 4). So the vote decides only
+inside a **zone**, the detector's boxes accepted in the images of the window, each grown
+by :data:`ZONE_MARGIN` of its size on every side; elsewhere an image keeps its own mask
+(0.692 with the zone). Only ``geometry-objects`` votes (docs/masks.md, "The temporal
+vote").
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator
+
+import cv2
+import numpy as np
+
+from colmask.interfaces import Segmentation
+from colmask.masks.segmenters.geometry import cues
+
+#: the zone around an accepted box, on each side, as a share of the box's width / height
+#: (not tuned: a mover's box shifts and grows about this much over a window of 9 images)
+ZONE_MARGIN = 0.25
+
+Flow = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+def carried(mask: np.ndarray, flow: np.ndarray) -> np.ndarray:
+    """``mask`` [h x w] float32 of another image sampled where this image's pixels go
+    (``flow`` this -> other, [h x w x 2] px); 0 outside the other image."""
+    h, w = mask.shape
+    xs, ys = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    return cues.warp_to(mask, np.dstack([xs + flow[..., 0], ys + flow[..., 1]]), (w, h))
+
+
+def zone(boxes: Iterable[np.ndarray], shape: tuple[int, int]) -> np.ndarray:
+    """[H x W] bool: ``boxes`` (x0, y0, x1, y1 px) each grown by ZONE_MARGIN of its size."""
+    out = np.zeros(shape, bool)
+    h, w = shape
+    for x0, y0, x1, y1 in boxes:
+        gx, gy = ZONE_MARGIN * (x1 - x0), ZONE_MARGIN * (y1 - y0)
+        out[int(max(0, y0 - gy)):int(min(h, np.ceil(y1 + gy))),
+            int(max(0, x0 - gx)):int(min(w, np.ceil(x1 + gx)))] = True
+    return out
+
+
+def vote(results: Iterable[tuple[Segmentation, np.ndarray, np.ndarray | None]], radius: int,
+         share: float, flow: Flow) -> Iterator[Segmentation]:
+    """Each of ``results`` ((segmentation, its image as working-size grey uint8, the boxes
+    [B x 4] px that make its zone or None: the whole image), in sequence order) with its
+    occluder replaced, inside the zone of the images in its window, by the vote of itself
+    and ``radius`` images on each side; ``info["temporal"]`` says what changed.
+    ``flow(grey, other)`` is the optical flow between two of the images, [h x w x 2] px.
+    Holds 2 radius + 1 images at a time."""
+    window: deque[tuple[Segmentation, np.ndarray, np.ndarray, np.ndarray | None]] = deque()
+    ahead = iter(results)
+    done = False
+    centre = 0  # index into window of the next image to decide
+    while True:
+        while not done and len(window) - centre <= radius:
+            item = next(ahead, None)
+            if item is None:
+                done = True
+                break
+            result, grey, boxes = item
+            small = cv2.resize(result.occluder.astype(np.float32), grey.shape[::-1],
+                               interpolation=cv2.INTER_AREA)
+            window.append((result, grey, small, boxes))
+        if centre >= len(window):
+            return
+        yield _decide(window, centre, share, flow)
+        if centre >= radius:
+            window.popleft()
+        else:
+            centre += 1
+
+
+def _decide(window: deque, centre: int, share: float, flow: Flow) -> Segmentation:
+    result, grey, small, _ = window[centre]
+    h, w = result.occluder.shape
+    if any(boxes is None for *_, boxes in window):
+        where = np.ones((h, w), bool)
+    else:
+        where = zone([b for *_, boxes in window for b in boxes], (h, w))
+    # an image the cues abstained on has no say: its empty mask is "unknown", not "none"
+    voters = [k for k, (other, *_) in enumerate(window) if not other.info.get("abstained")]
+    if not where.any() or not voters:  # no box in the window, or no one to vote
+        result.info["temporal"] = {"votes": 0, "added_px": 0, "removed_px": 0}
+        return result
+    total = np.zeros_like(small)
+    for k in voters:
+        _, other_grey, other_small, _ = window[k]
+        total += other_small if k == centre else carried(other_small, flow(grey, other_grey))
+    votes = len(voters)
+    p = cv2.resize(total / votes, (w, h), interpolation=cv2.INTER_LINEAR)
+    decided = np.where(where, p >= share, result.occluder)
+    added, removed = decided & ~result.occluder, result.occluder & ~decided
+    if result.probability is not None:  # where the vote decided, its share is the chance
+        changed = added | removed
+        result.probability = np.where(changed, p, result.probability).astype(np.float32)
+    result.occluder = decided
+    result.info["temporal"] = {"votes": votes, "added_px": int(added.sum()),
+                               "removed_px": int(removed.sum())}
+    return result
