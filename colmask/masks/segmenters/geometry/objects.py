@@ -261,8 +261,7 @@ class GeometryObjectsSegmenter(GeometrySegmenter):
             self.objects["tracked"] += sum(b["tracked"] for b in info)
             self.objects["added_px"] += int(added.sum())
             self.objects["removed_px"] += int(removed.sum())
-            grey = cv2.cvtColor(cv2.resize(image, self._work, interpolation=cv2.INTER_AREA),
-                                cv2.COLOR_RGB2GRAY)
+            grey = cv2.cvtColor(self._image(result.index), cv2.COLOR_RGB2GRAY)  # work size
             yield result, grey, np.array([boxes[i] for i, _, _ in accepted]).reshape(-1, 4)
 
     def report(self) -> dict[str, Any]:
