@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -35,12 +36,18 @@ ZONE_MARGIN = 0.25
 Flow = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 
+@lru_cache(maxsize=4)
+def _pixels(h: int, w: int) -> np.ndarray:
+    """[h x w x 2] float32: each pixel's (x, y), made once per working size."""
+    xs, ys = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    return np.dstack([xs, ys])
+
+
 def carried(mask: np.ndarray, flow: np.ndarray) -> np.ndarray:
     """``mask`` [h x w] float32 of another image sampled where this image's pixels go
     (``flow`` this -> other, [h x w x 2] px); 0 outside the other image."""
     h, w = mask.shape
-    xs, ys = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
-    return cues.warp_to(mask, np.dstack([xs + flow[..., 0], ys + flow[..., 1]]), (w, h))
+    return cues.warp_to(mask, _pixels(h, w) + flow, (w, h))
 
 
 def zone(boxes: Iterable[np.ndarray], shape: tuple[int, int]) -> np.ndarray:
