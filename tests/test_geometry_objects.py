@@ -119,7 +119,7 @@ def test_the_cow_s_flat_flank_is_completed_on_real_footage(cows, yolov3_tiny, tm
                         cv2.IMREAD_GRAYSCALE) > 0 for name in sequence.names]
     plain = [r.occluder for r in GeometrySegmenter().segment(sequence)]
     segmenter = GeometryObjectsSegmenter(checkpoint=yolov3_tiny / "yolov3-tiny.weights",
-                                         device="cpu", temporal_radius=0)
+                                         device="cpu", temporal_radius=0, exclusive=False)
     results = list(segmenter.segment(sequence))
     assert [r.index for r in results] == list(range(12))
     before = np.mean([_iou(m, t) for m, t in zip(plain, truth, strict=True)])
@@ -139,6 +139,12 @@ def test_the_cow_s_flat_flank_is_completed_on_real_footage(cows, yolov3_tiny, tm
     report = segmenter.report()["objects"]
     assert report["images"] == 12 and report["images_with_objects"] >= 10  # measured 12
     assert report["added_px"] > 0 and report["removed_px"] == 0  # not exclusive: a union
+    # exclusive (the default) drops geometry regions beside the cow; few here (860 px)
+    exclusive = GeometryObjectsSegmenter(checkpoint=yolov3_tiny / "yolov3-tiny.weights",
+                                         device="cpu", temporal_radius=0)
+    kept = list(exclusive.segment(sequence))
+    assert exclusive.report()["objects"]["removed_px"] > 0
+    assert np.mean([_iou(r.occluder, t) for r, t in zip(kept, truth, strict=True)]) > after - 0.01
 
 
 def test_the_mask_stage_records_each_image_s_objects(cows, yolov3_tiny, tmp_path):
@@ -174,3 +180,40 @@ def test_exclusive_keeps_only_the_regions_that_touch_an_accepted_box():
     assert kept[10:20, 10:20].all() and kept[15:18, 18:40].all()
     assert not kept[40:50, 60:70].any()
     assert not touching(mask, []).any()
+
+
+def test_exclusive_keeps_a_hook_that_stays_put_beside_a_detected_object(crane_small,
+                                                                        yolov3_tiny):
+    # crane-small: the geometry finds the hook and its cables, which no detector knows. A
+    # "truck" box in the bottom-left corner of every image (the detector stood in for,
+    # support 0 so that it is accepted) makes each image exclusive: the regions that stay
+    # put in the image are kept, plain exclusive (rig_radius 0) drops them
+    from colmask.masks.segmenters.geometry.segmenter import GeometrySegmenter
+
+    sequence = list_images(crane_small / "images")
+    plain = [r.occluder for r in GeometrySegmenter().segment(sequence)]
+    w, h = sequence.size
+    truck = np.array([[0.0, h - 30.0, 40.0, h]], np.float32)
+
+    def masks(**options):
+        segmenter = GeometryObjectsSegmenter(
+            checkpoint=yolov3_tiny / "yolov3-tiny.weights", device="cpu", support=0.0,
+            temporal_radius=0, **options)
+        segmenter.detector.detect = lambda image: (truck, np.ones(1, np.float32),
+                                                   np.array([7]))  # COCO "truck"
+        return [r.occluder for r in segmenter.segment(sequence)], segmenter.report()
+
+    camera = cv2.imread(str(crane_small / "gt" / "camera_mask.png"), cv2.IMREAD_GRAYSCALE) == 0
+    truth = [(cv2.imread(str(crane_small / "gt" / "masks" / f"{name}.png"),
+                         cv2.IMREAD_GRAYSCALE) == 0) & ~camera for name in sequence.names]
+
+    def iou(found):
+        return np.mean([_iou(m & ~camera, t) for m, t in zip(found, truth, strict=True)])
+
+    kept, report = masks()
+    dropped, _ = masks(rig_radius=0)
+    # measured: geometry 0.679, exclusive 0.740 (its false positives on the ground go),
+    # plain exclusive 0.370
+    assert iou(kept) > iou(plain)
+    assert iou(dropped) < iou(plain) - 0.2
+    assert report["objects"]["rig_kept_px"] > 0

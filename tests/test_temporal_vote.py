@@ -10,7 +10,7 @@ import pytest
 
 from colmask.interfaces import Segmentation
 from colmask.masks.segmenters.geometry import cues
-from colmask.masks.segmenters.geometry.temporal import carried, vote, zone
+from colmask.masks.segmenters.geometry.temporal import carried, rig_regions, staying, vote, zone
 
 
 def _iou(a: np.ndarray, b: np.ndarray) -> float:
@@ -117,3 +117,45 @@ def test_an_image_the_cues_abstained_on_has_no_say():
     out = list(vote(zip(results, greys, [None] * 9, strict=True), 2, 0.5, cues.FlowField()))
     assert _iou(out[2].occluder, truths[2]) > 0.8 and out[2].info["temporal"]["votes"] == 2
     assert _iou(out[3].occluder, truths[3]) > 0.8 and out[3].info["temporal"]["votes"] == 2
+
+
+def _hook_and_mover(frames: int = 21):
+    """Masks [120 x 160] of a "hook" that sways 6 px about one place in the image and of a
+    false positive that slides 8 px per image with the scene."""
+    masks = []
+    for t in range(frames):
+        m = np.zeros((120, 160), bool)
+        x = 40 + round(6 * np.sin(t))
+        m[20:50, x:x + 12] = True  # the hook
+        m[80:92, (5 + 8 * t) % 150:(5 + 8 * t) % 150 + 10] = True  # moves with the scene
+        masks.append(m)
+    return masks
+
+
+def test_a_swaying_hook_stays_put_and_a_false_positive_on_the_scene_does_not():
+    masks = _hook_and_mover()
+    results = [Segmentation(index=i, occluder=m) for i, m in enumerate(masks)]
+    out = list(staying(results, 6, 12, (160, 120)))
+    assert [r.index for r, _ in out] == list(range(21))
+    for result, stay in out:
+        kept = rig_regions(result.occluder, stay, 0.8)
+        assert kept[20:50].sum() == result.occluder[20:50].sum()  # the hook, whole
+        assert not kept[80:92].any()  # the mover
+    # without slack the sway breaks the hook's stay up: it is not kept whole
+    _, stay = list(staying(results, 6, 0, (160, 120)))[10]
+    assert rig_regions(masks[10], stay, 0.8)[20:50].sum() < masks[10][20:50].sum()
+
+
+def test_the_stay_map_counts_only_the_images_the_cues_judged():
+    masks = _hook_and_mover(9)
+    results = [Segmentation(index=i, occluder=m) for i, m in enumerate(masks)]
+    for r in results[2:7]:
+        r.occluder = np.zeros_like(r.occluder)
+        r.info["abstained"] = "motion_model_unfit"
+    _, stay = list(staying(results, 4, 4, (160, 120)))[4]
+    assert stay.max() == 1.0  # four judged images, all with the hook: not diluted
+    assert stay[30, 48] == 1.0 and stay[100, 5] == 0.0
+    alone = [Segmentation(index=0, occluder=np.zeros((120, 160), bool),
+                          info={"abstained": "x"})]
+    (_, empty), = staying(alone, 4, 4, (160, 120))
+    assert not empty.any() and not rig_regions(masks[0], empty, 0.8).any()

@@ -12,20 +12,25 @@ objects are. Per image:
    cues saw something move there, so a parked car or a statue stays out. A box that
    overlaps (IoU > ``track_iou``) a box accepted in the previous image is accepted too,
    so an image where the cues saw little, or abstained, keeps a tracked object;
-3. GrabCut in each accepted box (the box probably object, a margin around it surely
-   not) adds the object's pixels to the mask. Nothing is taken away: an occluder that no
-   detector knows (a crane hook) keeps its geometry mask;
-4. the temporal vote (:mod:`.temporal`): near the boxes accepted in the window, the masks
+3. ``exclusive`` (below): the geometry regions that neither touch an accepted box nor
+   stay put in the image go;
+4. GrabCut in each accepted box (the box probably object, a margin around it surely
+   not) adds the object's pixels to the mask;
+5. the temporal vote (:mod:`.temporal`): near the boxes accepted in the window, the masks
    of ``temporal_radius`` images on each side, carried along the optical flow, and this
    image's own decide each pixel, so an image whose object went unseen takes its
    neighbours' and a one-image false positive goes. Away from them (a hook, a cable) the
    mask stays the geometry's.
 
-By default the masks are a union, so the detector can only add. With ``exclusive``, an
-image with an accepted object keeps only the geometry regions that touch its boxes (for
-footage whose occluders are all movable objects: a crane hook no detector knows would be
-dropped beside a detected truck). It needs weights, so it is not the default;
-``colmask masks IMAGES -o OUT --segmenter geometry-objects --checkpoint W``.
+By default (``exclusive``) an image with an accepted object keeps, of the geometry's
+regions, those that touch its boxes and those that **stay put** in the image: a region
+whose pixels the masks of the ``rig_radius`` images on each side cover, within
+``rig_slack`` px of sway, ``rig_share`` of the time on average (``temporal.staying``).
+That is a rig-attached occluder (a crane hook, its cables, an overlay), which no detector
+knows; a false positive on the moving scene goes. ``exclusive=false`` gives the union of
+the release before (the detector can only add). It needs weights, so it is not the
+``colmask masks`` default; ``colmask masks IMAGES -o OUT --segmenter geometry-objects
+--checkpoint W``.
 """
 
 from __future__ import annotations
@@ -165,9 +170,15 @@ class GeometryObjectsSegmenter(GeometrySegmenter):
             640, "longest side of the image at which GrabCut runs in its boxes", unit="px")
         device: str | None = option(None, "the detector's device: cpu / cuda")
         exclusive: bool = option(
-            False, "in an image with an accepted object, drop the geometry regions that touch "
-            "none of its boxes: for footage whose occluders are all movable objects, not "
-            "for a rig or a hook")
+            True, "in an image with an accepted object, drop the geometry regions that touch "
+            "none of its boxes and do not stay put in the image (false: keep all, a union)")
+        rig_radius: int = option(
+            16, "images on each side over which a region must stay put to be kept as "
+            "rig-attached by exclusive (0: none is)", unit="images")
+        rig_share: float = option(
+            0.8, "mean share of those images whose mask covers a region for it to stay put")
+        rig_slack: int = option(
+            16, "sway a region may have and still stay put (working-size px)", unit="px")
         temporal_radius: int = option(
             4, "images on each side whose masks, carried along the optical flow, vote on an "
             "image's mask (0: no vote)", unit="images")
@@ -193,6 +204,10 @@ class GeometryObjectsSegmenter(GeometrySegmenter):
             raise ColmaskError(
                 f"temporal_radius must be 0 or more and temporal_share in (0, 1], got "
                 f"{o.temporal_radius} and {o.temporal_share}")
+        if int(o.rig_radius) < 0 or not 0.0 < o.rig_share <= 1.0 or int(o.rig_slack) < 0:
+            raise ColmaskError(
+                f"rig_radius and rig_slack must be 0 or more and rig_share in (0, 1], got "
+                f"{o.rig_radius}, {o.rig_slack} and {o.rig_share}")
         if int(o.object_size) < 32:
             raise ColmaskError(f"object_size must be at least 32 px, got {o.object_size}")
         self.detector = YoloBoxSegmenter(checkpoint=o.checkpoint, config=o.config,
@@ -225,7 +240,14 @@ class GeometryObjectsSegmenter(GeometrySegmenter):
         o = self.options
         previous: list[np.ndarray] = []
         start = getattr(sequence, "start", 0)
-        for result in super().segment(sequence):
+        geometry = super().segment(sequence)
+        if o.exclusive and int(o.rig_radius) > 0:
+            self._sizes(sequence)  # the working size, as the geometry sets it on its start
+            stays = temporal.staying(geometry, int(o.rig_radius), int(o.rig_slack),
+                                     self._work)
+        else:
+            stays = ((result, None) for result in geometry)
+        for result, stay in stays:
             image = sequence.read(result.index - start)
             boxes, scores, classes = self.detector.detect(image)
             movable = self._movable()
@@ -236,6 +258,11 @@ class GeometryObjectsSegmenter(GeometrySegmenter):
             before = result.occluder
             if o.exclusive and accepted:
                 before = touching(before, [boxes[i] for i, _, _ in accepted])
+                if stay is not None:  # a rig-attached occluder is no false positive
+                    rig = temporal.rig_regions(result.occluder, stay, o.rig_share) & ~before
+                    result.info["rig_kept_px"] = int(rig.sum())
+                    self.objects["rig_kept_px"] += int(rig.sum())
+                    before |= rig
             grown = before.copy()
             info = []
             for i, share, tracked in accepted:
@@ -261,7 +288,10 @@ class GeometryObjectsSegmenter(GeometrySegmenter):
             self.objects["tracked"] += sum(b["tracked"] for b in info)
             self.objects["added_px"] += int(added.sum())
             self.objects["removed_px"] += int(removed.sum())
-            grey = cv2.cvtColor(self._image(result.index), cv2.COLOR_RGB2GRAY)  # work size
+            # at working size, as the geometry's own frames (its cache has moved on)
+            work = cv2.resize(image, self._work, interpolation=cv2.INTER_AREA) if (
+                image.shape[1], image.shape[0]) != self._work else image
+            grey = cv2.cvtColor(work, cv2.COLOR_RGB2GRAY)
             yield result, grey, np.array([boxes[i] for i, _, _ in accepted]).reshape(-1, 4)
 
     def report(self) -> dict[str, Any]:

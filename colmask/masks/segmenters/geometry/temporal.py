@@ -15,6 +15,11 @@ inside a **zone**, the detector's boxes accepted in the images of the window, ea
 by :data:`ZONE_MARGIN` of its size on every side; elsewhere an image keeps its own mask
 (0.692 with the zone). Only ``geometry-objects`` votes (docs/masks.md, "The temporal
 vote").
+
+:func:`staying` and :func:`rig_regions` tell the other kind of occluder, the one that
+rides with the camera (a hook, its cables, an overlay): its mask stays where it is in the
+image, within its sway, image after image, where a false positive on the moving scene
+does not. ``geometry-objects`` with ``exclusive`` keeps such regions outside its boxes.
 """
 
 from __future__ import annotations
@@ -59,6 +64,62 @@ def zone(boxes: Iterable[np.ndarray], shape: tuple[int, int]) -> np.ndarray:
         out[int(max(0, y0 - gy)):int(min(h, np.ceil(y1 + gy))),
             int(max(0, x0 - gx)):int(min(w, np.ceil(x1 + gx)))] = True
     return out
+
+
+def staying(results: Iterable[Segmentation], radius: int, slack: int, size: tuple[int, int]
+            ) -> Iterator[tuple[Segmentation, np.ndarray]]:
+    """Each of ``results`` (in sequence order) with its **stay map**, [h x w] float32 at the
+    working ``size`` (w, h): the share of the images within ``radius`` on each side, itself
+    included, whose occluder, grown by ``slack`` px, covers the pixel, in place (no flow).
+    An image the cues abstained on is not counted (its empty mask is "not judged"); a
+    window with none judged gives zeros. Holds radius + 1 segmentations and 2 radius + 1
+    working-size masks at a time."""
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * slack + 1, 2 * slack + 1))
+    window: deque[tuple[Segmentation | None, np.ndarray | None]] = deque()
+    total = np.zeros(size[::-1], np.float32)
+    judged = 0
+    ahead = iter(results)
+    done = False
+    centre = 0
+    while True:
+        while not done and len(window) - centre <= radius:
+            result = next(ahead, None)
+            if result is None:
+                done = True
+                break
+            grown = None
+            if not result.info.get("abstained"):
+                small = cv2.resize(result.occluder.astype(np.uint8), size,
+                                   interpolation=cv2.INTER_NEAREST)
+                grown = cv2.dilate(small, kernel) if slack > 0 else small
+                total += grown
+                judged += 1
+            window.append((result, grown))
+        if centre >= len(window):
+            return
+        yield window[centre][0], total / judged if judged else np.zeros_like(total)
+        window[centre] = (None, window[centre][1])  # its grown mask is all it still needs
+        if centre >= radius:
+            _, grown = window.popleft()
+            if grown is not None:
+                total -= grown
+                judged -= 1
+        else:
+            centre += 1
+
+
+def rig_regions(mask: np.ndarray, stay: np.ndarray, share: float) -> np.ndarray:
+    """[H x W] bool: the connected regions (8-connected) of ``mask`` [H x W] bool whose
+    mean stay (``stay``, :func:`staying`'s map at any size) is ``share`` or more, whole."""
+    n, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
+    if n <= 1:
+        return np.zeros(mask.shape, bool)
+    full = cv2.resize(stay, mask.shape[::-1], interpolation=cv2.INTER_NEAREST)
+    sums = np.bincount(labels.ravel(), full.ravel(), n)
+    counts = np.maximum(np.bincount(labels.ravel(), None, n), 1)
+    keep = sums / counts >= share
+    keep[0] = False
+    return keep[labels]
 
 
 def vote(results: Iterable[tuple[Segmentation, np.ndarray, np.ndarray | None]], radius: int,
