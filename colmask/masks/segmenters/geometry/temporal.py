@@ -27,6 +27,7 @@ from __future__ import annotations
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from functools import lru_cache
+from typing import Any
 
 import cv2
 import numpy as np
@@ -39,6 +40,7 @@ from colmask.masks.segmenters.geometry import cues
 ZONE_MARGIN = 0.25
 
 Flow = Callable[[np.ndarray, np.ndarray], np.ndarray]
+_END = object()  # the end of a stream (an item may be anything)
 
 
 @lru_cache(maxsize=4)
@@ -66,6 +68,33 @@ def zone(boxes: Iterable[np.ndarray], shape: tuple[int, int]) -> np.ndarray:
     return out
 
 
+def _centred(items: Iterable[Any], radius: int, enter: Callable[[Any], Any],
+             leave: Callable[[Any], None] | None = None) -> Iterator[tuple[deque, int]]:
+    """Slides a window of up to 2 ``radius`` + 1 entries (``enter(item)`` each, as it comes
+    in) over ``items``; yields (the window, its centre's index) for each item in order and
+    calls ``leave(entry)`` as an entry falls out."""
+    window: deque = deque()
+    ahead = iter(items)
+    done = False
+    centre = 0  # index into window of the next item
+    while True:
+        while not done and len(window) - centre <= radius:
+            item = next(ahead, _END)
+            if item is _END:
+                done = True
+                break
+            window.append(enter(item))
+        if centre >= len(window):
+            return
+        yield window, centre
+        if centre >= radius:
+            gone = window.popleft()
+            if leave is not None:
+                leave(gone)
+        else:
+            centre += 1
+
+
 def staying(results: Iterable[Segmentation], radius: int, slack: int, size: tuple[int, int]
             ) -> Iterator[tuple[Segmentation, np.ndarray]]:
     """Each of ``results`` (in sequence order) with its **stay map**, [h x w] float32 at the
@@ -75,37 +104,29 @@ def staying(results: Iterable[Segmentation], radius: int, slack: int, size: tupl
     window with none judged gives zeros. Holds radius + 1 segmentations and 2 radius + 1
     working-size masks at a time."""
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * slack + 1, 2 * slack + 1))
-    window: deque[tuple[Segmentation | None, np.ndarray | None]] = deque()
     total = np.zeros(size[::-1], np.float32)
     judged = 0
-    ahead = iter(results)
-    done = False
-    centre = 0
-    while True:
-        while not done and len(window) - centre <= radius:
-            result = next(ahead, None)
-            if result is None:
-                done = True
-                break
-            grown = None
-            if not result.info.get("abstained"):
-                small = cv2.resize(result.occluder.astype(np.uint8), size,
-                                   interpolation=cv2.INTER_NEAREST)
-                grown = cv2.dilate(small, kernel) if slack > 0 else small
-                total += grown
-                judged += 1
-            window.append((result, grown))
-        if centre >= len(window):
-            return
+
+    def enter(result: Segmentation) -> list:
+        nonlocal judged
+        grown = None
+        if not result.info.get("abstained"):
+            small = cv2.resize(result.occluder.astype(np.uint8), size,
+                               interpolation=cv2.INTER_NEAREST)
+            grown = cv2.dilate(small, kernel) if slack > 0 else small
+            total[...] += grown
+            judged += 1
+        return [result, grown]
+
+    def leave(entry: list) -> None:
+        nonlocal judged
+        if entry[1] is not None:
+            total[...] -= entry[1]
+            judged -= 1
+
+    for window, centre in _centred(results, radius, enter, leave):
         yield window[centre][0], total / judged if judged else np.zeros_like(total)
-        window[centre] = (None, window[centre][1])  # its grown mask is all it still needs
-        if centre >= radius:
-            _, grown = window.popleft()
-            if grown is not None:
-                total -= grown
-                judged -= 1
-        else:
-            centre += 1
+        window[centre][0] = None  # its grown mask is all the window still needs of it
 
 
 def rig_regions(mask: np.ndarray, stay: np.ndarray, share: float) -> np.ndarray:
@@ -130,27 +151,14 @@ def vote(results: Iterable[tuple[Segmentation, np.ndarray, np.ndarray | None]], 
     and ``radius`` images on each side; ``info["temporal"]`` says what changed.
     ``flow(grey, other)`` is the optical flow between two of the images, [h x w x 2] px.
     Holds 2 radius + 1 images at a time."""
-    window: deque[tuple[Segmentation, np.ndarray, np.ndarray, np.ndarray | None]] = deque()
-    ahead = iter(results)
-    done = False
-    centre = 0  # index into window of the next image to decide
-    while True:
-        while not done and len(window) - centre <= radius:
-            item = next(ahead, None)
-            if item is None:
-                done = True
-                break
-            result, grey, boxes = item
-            small = cv2.resize(result.occluder.astype(np.float32), grey.shape[::-1],
-                               interpolation=cv2.INTER_AREA)
-            window.append((result, grey, small, boxes))
-        if centre >= len(window):
-            return
+    def enter(item: tuple[Segmentation, np.ndarray, np.ndarray | None]) -> tuple:
+        result, grey, boxes = item
+        small = cv2.resize(result.occluder.astype(np.float32), grey.shape[::-1],
+                           interpolation=cv2.INTER_AREA)
+        return result, grey, small, boxes
+
+    for window, centre in _centred(results, radius, enter):
         yield _decide(window, centre, share, flow)
-        if centre >= radius:
-            window.popleft()
-        else:
-            centre += 1
 
 
 def _decide(window: deque, centre: int, share: float, flow: Flow) -> Segmentation:
