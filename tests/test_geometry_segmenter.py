@@ -14,7 +14,7 @@ from colmask import plugins
 from colmask.evaluate.masks import confusion, evaluate
 from colmask.images import list_images
 from colmask.masks.generate import generate
-from colmask.masks.segmenters.geometry.parallax import Step
+from colmask.masks.segmenters.geometry.parallax import Step, reversals
 from colmask.masks.segmenters.geometry.segmenter import GeometrySegmenter, GeometryWarning
 
 H, W = 240, 320
@@ -381,3 +381,24 @@ def test_bad_sequences_each_get_one_line_saying_so(tmp_path):
         frame = cv2.imread(str(tmp_path / "ten" / ten.names[k]))
         cv2.imwrite(str(shuffled / f"f{t:02d}.png"), frame)
     assert any("temporal order" in w for w in _warnings_of(list_images(shuffled)))
+
+
+def test_a_jittering_hand_held_camera_is_not_taken_for_shuffled_frames(shared_data):
+    # DAVIS goat's frames 24-35 (tuning split): the hand-held camera's motion reverses at
+    # about two in five steps, as shuffled frames' does, but adjacent frames look alike
+    folder = shared_data / "davis" / "goat" / "images"
+    if not folder.is_dir():
+        pytest.skip(f"DAVIS goat not in {shared_data}")
+    sequence = list_images(folder)
+    window = dataclasses.replace(sequence, names=sequence.names[24:36],
+                                 sizes=sequence.sizes[24:36])
+    segmenter = GeometrySegmenter()
+    list(segmenter.segment(window))
+    floor = segmenter._prompt_options.min_dominant_motion * segmenter._scale
+    assert reversals(segmenter._drift, floor) > 1 / 3  # measured 0.375
+    assert segmenter._likeness_ratio() < 0.65  # measured 0.57; shuffled about 1
+    assert not any("temporal order" in w for w in segmenter._sequence_warnings(12))
+    order = (0, 6, 1, 7, 2, 8, 3, 9, 4, 10, 5, 11)
+    shuffled = dataclasses.replace(window, names=[window.names[k] for k in order],
+                                   sizes=[window.sizes[k] for k in order])
+    assert any("temporal order" in w for w in _warnings_of(shuffled))

@@ -124,12 +124,8 @@ _FLOW_PRESETS = {
 PRESETS: dict[str, GeometryOptions] = {
     "paper": GeometryOptions(prompts=replace(PROMPT_PRESETS["paper"], stationary_cue=True)),
     "fast": GeometryOptions(
-        prompts=PROMPT_PRESETS["fast"], work_size=480,
-        matchers={"sift": {"max_size": 640, "max_features": 1024}},
-        flow_preset="fast",
-        still_offsets=3,
-        snap_window=45,
-    ),
+        prompts=PROMPT_PRESETS["fast"], work_size=480, flow_preset="fast", still_offsets=3,
+        matchers={"sift": {"max_size": 640, "max_features": 1024}}, snap_window=45),
 }
 
 
@@ -183,6 +179,7 @@ class GeometrySegmenter(SequenceReport, Segmenter):
         self.pairs: Counter[str] = Counter()
         self.comparisons: Counter[str] = Counter()  # stillness comparisons used / rejected
         self._drift: list[np.ndarray] = []  # the scene's motion at the centre, step by step
+        self._likeness, self._thumbs = Counter(), {}  # how alike frames look (order test)
         self._windowed = False
 
     # --- the stream ------------------------------------------------------------------------
@@ -201,7 +198,7 @@ class GeometrySegmenter(SequenceReport, Segmenter):
         self._borders: dict[int, np.ndarray] = {}
         self._steps: dict[tuple[int, int], parallax.Step] = {}  # scene motion a -> b = a +- 1
         self._identity = parallax.identity(self._work)
-        self._drift = []
+        self._drift, self._likeness, self._thumbs = [], Counter(), {}
         lag = max(o.still_offsets, 1) if o.stationary_cue else 1
         pending: list[ImagePrompts] = []
         waiting: list[Segmentation] = []  # frames before the first usable mask
@@ -261,6 +258,7 @@ class GeometrySegmenter(SequenceReport, Segmenter):
     def _record(self, prompts: ImagePrompts) -> None:
         # a window counts its core frames only: each pair and frame once over the windows
         counted = prompts.index in self._core
+        self._note_likeness(prompts.index, self._image(prompts.index), counted)
         for pair in prompts.pairs:
             if counted:
                 self.pairs[pair_status(prompts, pair.other)] += pair.other > prompts.index
@@ -500,6 +498,7 @@ class GeometrySegmenter(SequenceReport, Segmenter):
         if self._windowed:  # what the caller merges windows with (colmask.masks.windows)
             report["_window"] = {
                 "drift": [d.tolist() for d in self._drift],  # for the reversal test
+                "likeness": dict(self._likeness),  # and the order test
                 # the core's first masks are propagated from before it / it has a mask that
                 # its frames without geometry may take: mask propagation's reach
                 "leading": bool(self._leading), "anchored": self._anchored,

@@ -15,6 +15,7 @@ import warnings
 from collections import Counter
 from typing import TYPE_CHECKING, Any
 
+import cv2
 import numpy as np
 
 from colmask.masks.segmenters.geometry import parallax
@@ -23,14 +24,50 @@ if TYPE_CHECKING:
     from colmask.images import ImageSequence
 
 
+#: the order test's thumbnails (w, h px) and how many frames back each frame is compared
+THUMBNAIL = (64, 36)
+LIKENESS_LAGS = 4
+#: adjacent frames' mean grey difference over that of frames 2-4 apart, above which a
+#: sequence whose motion reverses looks shuffled: on the tuning split 0.43-0.70 in temporal
+#: order (DAVIS soapbox, scooter-black, cows, goat and goat's frames 24-35, which jitter;
+#: the crane renders, seed 0), 0.95-1.04 shuffled (0.78 for those 12 frames of goat)
+UNORDERED_LIKENESS = 0.75
+
+
 class GeometryWarning(UserWarning):
     """The sequence defeated the segmenter in a way the user should hear about."""
 
 
 class SequenceReport:
     """The sequence-level part of :class:`~.segmenter.GeometrySegmenter` (a mixin: it reads
-    the segmenter's counters ``pairs``, ``warnings``, ``comparisons``, ``_drift`` and its
-    ``config``)."""
+    the segmenter's counters ``pairs``, ``warnings``, ``comparisons``, ``_drift``,
+    ``_likeness`` and its ``config``)."""
+
+    def _note_likeness(self, index: int, image: np.ndarray, counted: bool) -> None:
+        """Frame ``index`` (working-size RGB ``image``, in sequence order) against the
+        :data:`LIKENESS_LAGS` before it: the sums of the mean grey differences of their
+        thumbnails, adjacent and further apart, in ``_likeness`` (a window counts its core
+        frames only; ``_thumbs`` holds the frames before)."""
+        thumb = cv2.resize(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY), THUMBNAIL,
+                           interpolation=cv2.INTER_AREA).astype(np.float32)
+        self._thumbs[index] = thumb
+        for lag in range(1, LIKENESS_LAGS + 1) if counted else ():
+            other = self._thumbs.get(index - lag)
+            if other is not None:
+                key = "adjacent" if lag == 1 else "further"
+                self._likeness[key] += float(np.abs(thumb - other).mean())
+                self._likeness[f"{key}_pairs"] += 1
+        self._thumbs.pop(index - LIKENESS_LAGS, None)
+
+    def _likeness_ratio(self) -> float | None:
+        """Adjacent frames' mean thumbnail difference over that of frames 2 to
+        :data:`LIKENESS_LAGS` apart (about 0.5 for video, 1 for shuffled frames); None
+        without both."""
+        like = self._likeness
+        if not like.get("adjacent_pairs") or not like.get("further_pairs"):
+            return None
+        further = like["further"] / like["further_pairs"]
+        return like["adjacent"] / like["adjacent_pairs"] / max(further, 1e-6)
 
     def _warn_sequence(self, n: int) -> None:
         for message in self._sequence_warnings(n):
@@ -56,9 +93,13 @@ class SequenceReport:
             )
         floor = self._prompt_options.min_dominant_motion * self._scale
         reversals = parallax.reversals(self._drift, floor)
-        if reversals is not None and reversals > 1 / 3:
+        likeness = self._likeness_ratio()
+        # a hand-held camera that jitters reverses too, but its adjacent frames look alike
+        if reversals is not None and reversals > 1 / 3 and (
+                likeness is None or likeness > UNORDERED_LIKENESS):
             said.append(
-                f"the camera's motion reverses at {reversals:.0%} of the frames: are the "
+                f"the camera's motion reverses at {reversals:.0%} of the frames and "
+                "adjacent frames look no more alike than frames further apart: are the "
                 "images in temporal order? (names are sorted; a shuffled sequence defeats "
                 "the temporal tests)"
             )
@@ -82,12 +123,13 @@ class SequenceReport:
         order), as one run over it gives; the sequence's warnings are said here."""
         self._sizes(sequence)
         self.warnings, self.pairs, self.comparisons = Counter(), Counter(), Counter()
-        self._drift = []
+        self._drift, self._likeness = [], Counter()
         for part in reports:
             self.warnings.update(part["warnings"])
             self.pairs.update(part["pairs"])
             self.comparisons.update(part["still_comparisons"])
             self._drift += [np.asarray(d) for d in part["_window"]["drift"]]
+            self._likeness.update(part["_window"]["likeness"])
         self._windowed = False
         self._warn_sequence(len(sequence))
         return self.report()
