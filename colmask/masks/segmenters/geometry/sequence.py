@@ -28,9 +28,9 @@ if TYPE_CHECKING:
 THUMBNAIL = (64, 36)
 LIKENESS_LAGS = 4
 #: adjacent frames' mean grey difference over that of frames 2-4 apart, above which a
-#: sequence whose motion reverses looks shuffled: on the tuning split 0.43-0.70 in temporal
-#: order (DAVIS soapbox, scooter-black, cows, goat and goat's frames 24-35, which jitter;
-#: the crane renders, seed 0), 0.95-1.04 shuffled (0.78 for those 12 frames of goat)
+#: sequence whose motion reverses looks shuffled (benchmarks/bench_order.py): on the tuning
+#: split 0.43-0.70 in temporal order (12-frame windows up to 0.745; goat's frames 24-35,
+#: which jitter, 0.57), 0.90 and more shuffled; held out, libby's fast pan is 0.77
 UNORDERED_LIKENESS = 0.75
 
 
