@@ -92,11 +92,12 @@ def run_variant(seq: Path, preset: str, options: dict, work: Path) -> dict:
 
 
 def speed(seq: Path, preset: str) -> dict:
+    from colmask import plugins
     from colmask.images import list_images
-    from colmask.masks.segmenters.geometry.segmenter import GeometrySegmenter
 
     sequence = list_images(seq / "images")
-    seg = GeometrySegmenter(preset=preset)
+    seg = plugins.create("segmenter", "geometry", preset=preset,
+                         **SUITE_SEGMENTER["segmenter_options"])  # --option, as strings
     wall, cpu = time.perf_counter(), time.process_time()
     n = sum(1 for _ in seg.segment(sequence))
     return {
@@ -314,7 +315,8 @@ def main() -> None:
     parser.add_argument("--segmenter", default="geometry", help="--suite: the segmenter run")
     parser.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
                         help="--suite: the segmenter's options (repeatable), e.g. "
-                        "checkpoint=WEIGHTS/yolov3-tiny.weights for geometry-objects")
+                        "checkpoint=WEIGHTS/yolov3-tiny.weights for geometry-objects; the "
+                        "speed run: the geometry segmenter's, e.g. still_sway=10")
     args = parser.parse_args()
     SUITE_SEGMENTER.update(segmenter=args.segmenter, segmenter_options=dict(
         item.split("=", 1) for item in args.option))

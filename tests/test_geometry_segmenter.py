@@ -11,6 +11,7 @@ import pytest
 from fakes.translating import translating_frames
 
 from colmask import plugins
+from colmask.errors import ColmaskError
 from colmask.evaluate.masks import confusion, evaluate
 from colmask.images import list_images
 from colmask.masks.generate import generate
@@ -31,7 +32,7 @@ def texture(h: int, w: int, seed: int) -> np.ndarray:
 
 
 def write_sequence(folder, n: int, occluder_dy: float = 0.0, parallax: float = 1.5,
-                   occluder_dx: float = 0.0):
+                   occluder_dx: float = 0.0, sway: float = 0.0):
     """A camera translating along x over a curved textured surface, and a textured
     occluder patch that stays still (``occluder_dy`` = 0) or moves down; masks [H x W].
 
@@ -40,7 +41,7 @@ def write_sequence(folder, n: int, occluder_dy: float = 0.0, parallax: float = 1
     """
     base, occ = texture(H, W + 600, 1), texture(80, 90, 3)[..., ::-1]
     frames, masks = translating_frames(base, occ, (H, W), PATCH, n, occluder_dy, parallax,
-                                       occluder_dx)
+                                       occluder_dx, sway)
     folder.mkdir(parents=True, exist_ok=True)
     for t, img in enumerate(frames):
         cv2.imwrite(str(folder / f"f{t:02d}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
@@ -116,6 +117,60 @@ def test_scene_score_marks_moved_ground_even_beside_a_still_occluder():
     assert scene[interior].max() == 0
     assert scene[ring].mean() > 0.3  # the 4 px envelope alone would call the ring still
     assert scene[far].mean() > 0.5
+
+
+def test_rig_motion_follows_a_swinging_patch_not_the_ground_behind_it():
+    """The rig's own motion is measured on the still region's pixels only: a patch that
+    swung 7 px right while the ground moved 12 px left is found to have moved 7 px (at
+    half size: within 2 px), and nothing is defined far from it."""
+    from colmask.masks.segmenters.geometry.sway import rig_motion
+
+    ground, patch = texture(H, W + 40, 1), texture(60, 70, 3)[..., ::-1]
+    y0, y1, x0, x1 = PATCH[0], PATCH[0] + 60, PATCH[2], PATCH[2] + 70
+    this, other = ground[:, :W].copy(), ground[:, 12:W + 12].copy()
+    this[y0:y1, x0:x1] = patch
+    other[y0:y1, x0 + 7:x1 + 7] = patch
+    region = np.zeros((H, W), bool)
+    region[y0:y1, x0:x1] = True
+    shift, defined = rig_motion(this, other, region, 10, 3)
+    interior = np.zeros((H, W), bool)
+    interior[y0 + 16:y1 - 16, x0 + 16:x1 - 16] = True
+    assert defined[interior].all()
+    assert np.abs(shift[interior, 0] - 7).max() <= 2 and np.abs(shift[interior, 1]).max() <= 2
+    near = cv2.dilate(region.astype(np.uint8), np.ones((65, 65), np.uint8)) > 0
+    assert not defined[~near].any()
+    assert rig_motion(this, this, region, 10, 3) is None  # did not move: nothing to add
+    # ground that moved 6 px with the scene is the scene's, not a rig's, once told the scene
+    near = ground[:, 6:W + 6]
+    scene = np.array([[1.0, 0, -6], [0, 1, 0], [0, 0, 1]])
+    assert rig_motion(ground[:, :W], near, region, 10, 3) is not None
+    assert rig_motion(ground[:, :W], near, region, 10, 3, scene) is None
+
+
+def test_a_swinging_bar_stays_still_to_the_rig_motion_hypothesis(tmp_path):
+    """A 14 px bar that swings +-7 px across itself while the camera passes (a cable below
+    a trolley camera) is not still within the 3 px tolerance in most comparisons: the
+    stillness cue alone (flow cue off) finds it better when the rig's own motion is
+    searched."""
+    bar = (116, 130, 60, 260)  # y0, y1, x0, x1: across the camera's motion, swinging in y
+    frames, masks = translating_frames(texture(H, W + 600, 1), texture(20, 220, 3), (H, W),
+                                       bar, 10, 0.0, 1.5, sway=7.0)
+    folder = tmp_path / "images"
+    folder.mkdir()
+    for t, img in enumerate(frames):
+        cv2.imwrite(str(folder / f"f{t:02d}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    sequence, found = list_images(folder), {}
+    for radius in (0, 10):
+        seg = plugins.create("segmenter", "geometry", still_sway=str(radius))  # as --option
+        seg.config = dataclasses.replace(seg.config, flow_cue=False)
+        results = list(seg.segment(sequence))[2:-2]
+        found[radius] = np.mean([iou(r, masks[r.index]) for r in results])
+        swung = seg.report()["still_comparisons"].get("swung", 0)
+        assert (swung > 0) == (radius > 0), swung
+    assert found[10] > 0.7 and found[10] > found[0] + 0.05, found
+    assert GeometrySegmenter().config.still_sway == 0  # off unless asked for (docs/masks.md)
+    with pytest.raises(ColmaskError, match="still_sway must be 0"):
+        GeometrySegmenter(still_sway=-1)
 
 
 def test_scene_fit_map_fits_moved_and_flat_ground_not_a_still_patch():
@@ -237,8 +292,6 @@ def test_featureless_frames_still_get_masks(tmp_path):
 
 
 def test_unknown_preset_names_the_valid_ones():
-    from colmask.errors import ColmaskError
-
     with pytest.raises(ColmaskError, match="paper"):
         GeometrySegmenter(preset="nope")
 

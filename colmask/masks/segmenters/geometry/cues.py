@@ -18,6 +18,8 @@ All maps are [h x w] float32 in [0, 1] at the working resolution.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import cv2
 import numpy as np
 
@@ -205,6 +207,18 @@ def scene_fit_map(
     return _envelope_residual(image, warped, box, slack) < fit
 
 
+@dataclass
+class StillTest:
+    """One stillness comparison's residuals ([h x w] float32 each; ``still_test``)."""
+
+    other: np.ndarray  # the other frame at this one's exposure, as it is
+    inside: np.ndarray  # bool: the scene's motion lands inside the other frame's valid pixels
+    r0: np.ndarray  # zero motion, ``slack`` px tolerant
+    rh: np.ndarray  # the scene's motion, ``slack`` px tolerant
+    r0_tight: np.ndarray  # the same two, ``scene_slack`` px tolerant
+    rh_tight: np.ndarray
+
+
 def stillness_map(
     image: np.ndarray, other: np.ndarray, where: np.ndarray, box: int, contrast: float, slack: int,
     other_valid: np.ndarray | None = None, scene_fit: float = 10.0, scene_slack: int = 1,
@@ -230,6 +244,16 @@ def stillness_map(
     gradient, a wall of one colour, a stripe along the motion) the patch would look
     the same whether it moved or not, and a small r0 is no evidence of stillness.
     """
+    test = still_test(image, other, where, box, slack, other_valid, scene_slack, self_test)
+    score, scene = still_scores(test, contrast, scene_fit)
+    return score, test.inside, scene
+
+
+def still_test(
+    image: np.ndarray, other: np.ndarray, where: np.ndarray, box: int, slack: int,
+    other_valid: np.ndarray | None = None, scene_slack: int = 1, self_test: bool = False,
+) -> StillTest:
+    """The residuals behind ``stillness_map`` (same arguments), for ``still_scores``."""
     h, w = image.shape[:2]
     b, warped = _exposed_and_warped(image, other, where)
     valid = np.ones((h, w), np.uint8) if other_valid is None else other_valid.astype(np.uint8)
@@ -239,16 +263,54 @@ def stillness_map(
     if self_test:  # a patch that looks the same moved by the scene's motion proves nothing
         moved = warp_to(image, where, (w, h))
         rh = np.minimum(rh, _envelope_residual(image, moved, box, slack))
-    score = np.clip((rh - r0) * (1.0 / contrast), 0.0, 1.0)
-    score[~inside] = 0.0
-    # the converse, with a tight tolerance (the ``slack`` envelope would take a ground pixel
-    # beside a still cable for still): the scene's motion explains the colours, stillness not
+    # the converse uses a tight tolerance (the ``slack`` envelope would take a ground pixel
+    # beside a still cable for still)
     if scene_slack != slack:
-        r0 = _envelope_residual(image, b, box, scene_slack)
-        rh = _envelope_residual(image, warped, box, scene_slack)
-    scene = np.where(rh < scene_fit, np.clip((r0 - rh) * (1.0 / contrast), 0.0, 1.0), 0.0)
-    scene[~inside] = 0.0
-    return score.astype(np.float32), inside, scene.astype(np.float32)
+        tight = (_envelope_residual(image, b, box, scene_slack),
+                 _envelope_residual(image, warped, box, scene_slack))
+    else:
+        tight = (r0, rh)
+    return StillTest(b, inside, r0, rh, *tight)
+
+
+def still_scores(
+    test: StillTest, contrast: float, scene_fit: float = 10.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """(stillness score, scene score) of ``stillness_map`` from a comparison's residuals."""
+    score = np.clip((test.rh - test.r0) * (1.0 / contrast), 0.0, 1.0)
+    score[~test.inside] = 0.0
+    # the scene's motion explains the colours, stillness not: demonstrably moved with it
+    scene = np.where(test.rh_tight < scene_fit,
+                     np.clip((test.r0_tight - test.rh_tight) * (1.0 / contrast), 0.0, 1.0), 0.0)
+    scene[~test.inside] = 0.0
+    return score.astype(np.float32), scene.astype(np.float32)
+
+
+def swing(
+    image: np.ndarray, test: StillTest, rig: tuple[np.ndarray, np.ndarray], box: int,
+    slack: int, scene_slack: int,
+) -> None:
+    """Where the rig moved (``sway.rig_motion``: its shift, where defined), make ``test``'s
+    zero-motion residuals the better of "did not move" and "moved with the rig" (in place;
+    only the defined pixels' bounding box is computed)."""
+    shift, defined = rig
+    ys, xs = np.nonzero(defined)
+    h, w = defined.shape
+    m = slack + box  # the envelope and the box filter reach this far
+    y0, y1 = max(ys.min() - m, 0), min(ys.max() + 1 + m, h)
+    x0, x1 = max(xs.min() - m, 0), min(xs.max() + 1 + m, w)
+    gy, gx = np.mgrid[y0:y1, x0:x1].astype(np.float32)
+    swung = cv2.remap(test.other, gx + shift[y0:y1, x0:x1, 0], gy + shift[y0:y1, x0:x1, 1],
+                      cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    here = image[y0:y1, x0:x1]
+    where = defined[y0:y1, x0:x1]
+    for name, tolerance in (("r0", slack), ("r0_tight", scene_slack)):
+        residual = getattr(test, name)
+        if name == "r0_tight" and test.r0_tight is test.r0:
+            continue  # one map for both tolerances
+        window = residual[y0:y1, x0:x1]
+        rig_r = _envelope_residual(here, swung, box, tolerance)
+        window[where] = np.minimum(window[where], rig_r[where])
 
 
 def robust_top(

@@ -413,3 +413,11 @@ def _image_prompts(i: int, analyses: list[PairAnalysis], options: PromptOptions)
 def options_dict(options: PromptOptions) -> dict[str, Any]:
     """The options as a JSON-ready dict (for reports)."""
     return asdict(options)
+
+
+def pair_status(prompts: ImagePrompts, other: int) -> str:
+    """The status recorded for ``prompts``' pair with image ``other`` ("unknown": none)."""
+    for stats in prompts.info.get("pairs", []):
+        if other in stats["pair"]:
+            return stats["status"]
+    return "unknown"

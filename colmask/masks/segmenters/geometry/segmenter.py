@@ -12,7 +12,8 @@ Per image (sequence order, as a stream with a lag of ``still_offsets`` frames):
    failures at the frame edge hit one;
 3. stillness cue, the second cue (``cues.stillness_map``): for frames up
    to ``still_offsets`` away, does "this pixel did not move" explain the
-   colours better than the scene's motion H? Robustly combined over the
+   colours better than the scene's motion H (or, ``still_sway``, the rig's own
+   motion: ``sway.rig_motion``)? Robustly combined over the
    comparisons, after a first pass has removed the pixels whose scene point
    is hidden behind the occluder in the other frame; with it the converse,
    tight (1 px) scene score: pixels that demonstrably moved with the scene are
@@ -37,6 +38,7 @@ from __future__ import annotations
 from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
+from itertools import chain
 from typing import Any
 
 import cv2
@@ -46,12 +48,13 @@ from colmask import plugins
 from colmask.errors import ColmaskError
 from colmask.images import ImageSequence
 from colmask.interfaces import Segmentation, Segmenter, option
-from colmask.masks.segmenters.geometry import cues, parallax, regions, soft
+from colmask.masks.segmenters.geometry import cues, parallax, regions, soft, sway
 from colmask.masks.segmenters.geometry.prompts import PRESETS as PROMPT_PRESETS
 from colmask.masks.segmenters.geometry.prompts import (
     ImagePrompts,
     PairGeometry,
     PromptOptions,
+    pair_status,
     scaled,
     sequence_prompts,
 )
@@ -81,6 +84,7 @@ class GeometryOptions:
     still_slack: int = 3  # px, occluder sway between compared frames that still counts as still
     still_contrast: float = 25.0  # RGB-sum residual gap that makes a pixel fully "still"
     still_top: float = 0.5  # share of the comparisons (after the largest) a still score averages
+    still_sway: int = 0  # px, reach of the rig's own motion between compared frames (0: off)
     scene_fit: float = 10.0  # RGB-sum residual under which the scene's motion fits a pixel
     scene_slack: int = 1  # px, tolerance of that scene test (tight: a pixel beside a cable)
     scene_veto: float = 0.1  # scene score above which a pixel is never occluder (1 = off)
@@ -150,6 +154,8 @@ class GeometrySegmenter(SequenceReport, Segmenter):
             unit="px")
         soft_calibrated: bool | None = option(
             None, "--soft: the calibrated probability, not the raw anomaly score (None: on)")
+        still_sway: int | None = option(None, "how far the stillness test looks for a swinging "
+                                        "hook's own motion (None: preset's, 0: off)", unit="px")
 
     def __init__(self, options: Options | None = None, /, **overrides: Any) -> None:
         super().__init__(options, **overrides)
@@ -165,10 +171,11 @@ class GeometrySegmenter(SequenceReport, Segmenter):
             config = replace(
                 config, stationary_cue=cue, prompts=replace(config.prompts, stationary_cue=cue),
             )
-        if given.work_size is not None:
-            config = replace(config, work_size=int(given.work_size))
-        if given.soft_calibrated is not None:
-            config = replace(config, soft_calibrated=given.soft_calibrated)
+        for name in ("work_size", "soft_calibrated", "still_sway"):
+            if getattr(given, name) is not None:
+                config = replace(config, **{name: getattr(given, name)})
+        if config.still_sway < 0:
+            raise ColmaskError(f"still_sway must be 0 (off) or more px, not {config.still_sway}")
         if config.flow_preset not in _FLOW_PRESETS:
             raise ColmaskError(f"unknown flow preset {config.flow_preset!r}")
         #: the resolved algorithm settings (``options`` are what the user gave)
@@ -205,7 +212,7 @@ class GeometrySegmenter(SequenceReport, Segmenter):
         last: np.ndarray | None = None
         self._leading = None  # in a window: did its first core frame lack geometry?
         stream = sequence_prompts(sequence, self.matcher, o.prompts)
-        for prompts in _chain(stream, None):
+        for prompts in chain(stream, [None]):  # None marks the stream's end
             if prompts is not None:
                 self._record(prompts)
                 pending.append(prompts)
@@ -339,11 +346,11 @@ class GeometrySegmenter(SequenceReport, Segmenter):
         comparison again with the pixels whose scene point is hidden behind that
         region in the other frame left out: they mismatch under the dominant
         motion because of the occlusion, and would draw a ghost of the occluder
-        beside it.
+        beside it. With ``still_sway``, "it moved with the rig" (sway.py) counts as still.
         """
         o, po = self.config, self._prompt_options
         first, end = self._start, self._start + len(self._sequence)
-        scores, scenes, defined, motions = [], [], [], []
+        scores, scenes, defined, motions, tests = [], [], [], [], []
         for k in range(max(first, c - o.still_offsets), min(end, c + o.still_offsets + 1)):
             where = None if k == c else self._scene(c, k)
             if where is None:
@@ -351,25 +358,32 @@ class GeometrySegmenter(SequenceReport, Segmenter):
             if parallax.median_motion(where, self._work) < po.min_dominant_motion * self._scale:
                 self.comparisons["static"] += 1
                 continue  # a camera that did not move cannot tell still from scene
-            score, inside, scene = cues.stillness_map(
-                image, self._image(k), where, o.still_box, o.still_contrast, o.still_slack,
-                other_valid=~self._border(k), scene_fit=o.scene_fit, scene_slack=o.scene_slack,
-                self_test=o.still_self_test,
-            )
+            test = cues.still_test(image, self._image(k), where, o.still_box, o.still_slack,
+                                   ~self._border(k), o.scene_slack, o.still_self_test)
+            score, scene = cues.still_scores(test, o.still_contrast, o.scene_fit)
             if float(scene.sum()) < float(score.sum()):
                 self.comparisons["rejected"] += 1
                 continue
             self.comparisons["used"] += 1
             scores.append(score)
             scenes.append(scene)
-            defined.append(inside)
+            defined.append(test.inside)
             motions.append(where)
+            tests.append(test)
         if not scores:
             return []
         # the first pass only marks the still region: a plain mean over defined maps will do
         count = np.maximum(np.sum(defined, axis=0), 1)
         first = np.sum([np.where(d, m, 0) for m, d in zip(scores, defined, strict=True)], 0) / count
         hidden = (first > o.anomaly_threshold).astype(np.uint8)
+        for j, test in enumerate(tests if o.still_sway > 0 and hidden.any() else []):
+            # the still region may have swung with the rig between the frames (sway.py)
+            rig = sway.rig_motion(image, test.other, hidden > 0, o.still_sway, o.still_slack,
+                                  motions[j])
+            if rig is not None:
+                self.comparisons["swung"] += 1
+                cues.swing(image, test, rig, o.still_box, o.still_slack, o.scene_slack)
+                scores[j], scenes[j] = cues.still_scores(test, o.still_contrast, o.scene_fit)
         if hidden.any():
             for j, where in enumerate(motions):
                 behind = cues.warp_to(hidden, where, self._work, nearest=True) > 0
@@ -504,16 +518,3 @@ class GeometrySegmenter(SequenceReport, Segmenter):
                 "leading": bool(self._leading), "anchored": self._anchored,
             }
         return report
-
-
-def _chain(iterable, sentinel):
-    """``iterable`` followed by one ``sentinel`` (marks the end of the stream)."""
-    yield from iterable
-    yield sentinel
-
-
-def pair_status(prompts: ImagePrompts, other: int) -> str:
-    for stats in prompts.info.get("pairs", []):
-        if other in stats["pair"]:
-            return stats["status"]
-    return "unknown"
