@@ -318,6 +318,17 @@ def main() -> None:
                         "checkpoint=WEIGHTS/yolov3-tiny.weights for geometry-objects; the "
                         "speed run: the geometry segmenter's, e.g. still_sway=10")
     args = parser.parse_args()
+    from colmask.errors import ColmaskError
+    from colmask.files import output_lock
+
+    try:  # a second run on the same --data would overwrite this one's outputs mid-way
+        with output_lock(args.data):
+            _main(args)
+    except ColmaskError as exc:
+        raise SystemExit(f"bench_masks.py: {exc}") from None
+
+
+def _main(args: argparse.Namespace) -> None:
     SUITE_SEGMENTER.update(segmenter=args.segmenter, segmenter_options=dict(
         item.split("=", 1) for item in args.option))
     os.environ.setdefault("COLMASK_PROGRESS", "0")
