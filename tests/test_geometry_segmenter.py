@@ -122,7 +122,8 @@ def test_scene_score_marks_moved_ground_even_beside_a_still_occluder():
 def test_rig_motion_follows_a_swinging_patch_not_the_ground_behind_it():
     """The rig's own motion is measured on the still region's pixels only: a patch that
     swung 7 px right while the ground moved 12 px left is found to have moved 7 px (at
-    half size: within 2 px), and nothing is defined far from it."""
+    half size: within 2 px), and nothing is defined far from it. Told the scene's motion,
+    a region that moved with the scene is left out."""
     from colmask.masks.segmenters.geometry.sway import rig_motion
 
     ground, patch = texture(H, W + 40, 1), texture(60, 70, 3)[..., ::-1]
@@ -141,10 +142,10 @@ def test_rig_motion_follows_a_swinging_patch_not_the_ground_behind_it():
     assert not defined[~near].any()
     assert rig_motion(this, this, region, 10, 3) is None  # did not move: nothing to add
     # ground that moved 6 px with the scene is the scene's, not a rig's, once told the scene
-    near = ground[:, 6:W + 6]
+    moved = ground[:, 6:W + 6]
     scene = np.array([[1.0, 0, -6], [0, 1, 0], [0, 0, 1]])
-    assert rig_motion(ground[:, :W], near, region, 10, 3) is not None
-    assert rig_motion(ground[:, :W], near, region, 10, 3, scene) is None
+    assert rig_motion(ground[:, :W], moved, region, 10, 3) is not None
+    assert rig_motion(ground[:, :W], moved, region, 10, 3, scene) is None
 
 
 def test_a_swinging_bar_stays_still_to_the_rig_motion_hypothesis(tmp_path):
