@@ -83,6 +83,28 @@ def residual_field(
     return (sums[..., :2] / weight).astype(np.float32)
 
 
+def scene_step(H: np.ndarray, this: np.ndarray, other: np.ndarray, inlier: np.ndarray,
+               size: tuple[int, int], threshold: float, planar: float, min_motion: float,
+               sigma: float) -> Step:
+    """The scene's motion to a neighbour (work px): H, plus for a strongly non-planar pair
+    the parallax of its scene matches.
+
+    this, other: [M x 2] work px of the pair's matches, ``inlier`` [M] bool the epipolar
+    ones; a pair where H explains ``planar`` of the inliers within ``threshold`` px keeps H
+    alone. Matches that move less than ``min_motion`` of what H predicts are the occluder
+    candidates (a rig riding with the camera): they never shape the field, at any speed.
+    """
+    if not inlier.any():
+        return Step(H)
+    by_h = cv2.perspectiveTransform(this[None].astype(np.float64), H)[0]
+    if np.mean(np.linalg.norm(by_h - other, axis=1)[inlier] <= threshold) >= planar:
+        return Step(H)  # near-planar: H alone describes the scene
+    lagging = (np.linalg.norm(other - this, axis=1)
+               < min_motion * np.linalg.norm(by_h - this, axis=1))
+    scene = inlier & ~lagging
+    return Step(H, residual_field(this[scene], other[scene], H, size, sigma))
+
+
 def median_motion(where: np.ndarray, size: tuple[int, int]) -> float:
     """Median displacement px of the frame's corners and centre under ``where``: H
     [3 x 3] or a positions map [h x w x 2]; size = (w, h)."""

@@ -24,7 +24,8 @@ Per image (sequence order, as a stream with a lag of ``still_offsets`` frames):
    no-grid: one outlier is enough; matches that leave the scene's motion vote
    too); enclosed flat holes are filled; the boundary band is re-decided by
    local colour, twice; large compact regions are completed by GrabCut in a band
-   (``regions.complete_objects``: a moving object's flat parts);
+   (``regions.complete_objects``: a moving object's flat parts); straight thin
+   strips (cables) are filled along their lines between their pieces (``lines``);
 5. frames whose pairs all failed take the nearest earlier (else later) mask:
    occluders that hang from the camera rig stay put in the image.
 
@@ -48,7 +49,7 @@ from colmask import plugins
 from colmask.errors import ColmaskError
 from colmask.images import ImageSequence
 from colmask.interfaces import Segmentation, Segmenter, option
-from colmask.masks.segmenters.geometry import cues, parallax, regions, soft, sway
+from colmask.masks.segmenters.geometry import cues, lines, parallax, regions, soft, sway
 from colmask.masks.segmenters.geometry.prompts import PRESETS as PROMPT_PRESETS
 from colmask.masks.segmenters.geometry.prompts import (
     ImagePrompts,
@@ -110,6 +111,9 @@ class GeometryOptions:
     complete_area: float = 0.005  # image share of a region completed by GrabCut (0: off) ...
     complete_fill: float = 0.2  # ... that fills this much of its box (not a cable) ...
     complete_band: int = 12  # px, ... within this band
+    line_width: int = 14  # px, widest straight thin strip (a cable) filled along its line (0: off)
+    line_length: int = 50  # px, ... its shortest line ...
+    line_gap: int = 15  # px, ... and the longest gap along it that the line bridges
     edge_margin: float = 0.02  # fraction of the width: no flow evidence this close to the edge
     support: bool = True  # keep only regions holding enough sparse outliers (the grid's test)
     support_radius: float = 1.0  # x grid cell: an outlier this close counts for a region
@@ -156,6 +160,8 @@ class GeometrySegmenter(SequenceReport, Segmenter):
             None, "--soft: the calibrated probability, not the raw anomaly score (None: on)")
         still_sway: int | None = option(None, "how far the stillness test looks for a swinging "
                                         "hook's own motion (None: preset's, 0: off)", unit="px")
+        line_width: int | None = option(None, "widest straight thin strip (a cable) filled "
+                                        "along its line (None: preset's, 14; 0: off)", unit="px")
 
     def __init__(self, options: Options | None = None, /, **overrides: Any) -> None:
         super().__init__(options, **overrides)
@@ -171,11 +177,13 @@ class GeometrySegmenter(SequenceReport, Segmenter):
             config = replace(
                 config, stationary_cue=cue, prompts=replace(config.prompts, stationary_cue=cue),
             )
-        for name in ("work_size", "soft_calibrated", "still_sway"):
+        for name in ("work_size", "soft_calibrated", "still_sway", "line_width"):
             if getattr(given, name) is not None:
                 config = replace(config, **{name: getattr(given, name)})
-        if config.still_sway < 0:
-            raise ColmaskError(f"still_sway must be 0 (off) or more px, not {config.still_sway}")
+        for name in ("still_sway", "line_width"):
+            if getattr(config, name) < 0:
+                raise ColmaskError(
+                    f"{name} must be 0 (off) or more px, not {getattr(config, name)}")
         if config.flow_preset not in _FLOW_PRESETS:
             raise ColmaskError(f"unknown flow preset {config.flow_preset!r}")
         #: the resolved algorithm settings (``options`` are what the user gave)
@@ -278,26 +286,11 @@ class GeometrySegmenter(SequenceReport, Segmenter):
             self.warnings[key.split(": ")[-1]] += 1
 
     def _scene_step(self, pair: PairGeometry) -> parallax.Step:
-        """The scene's motion to ``pair.other`` in work px: H, plus for a strongly
-        non-planar pair the parallax of its scene matches (``parallax``)."""
-        s, o = self._scale, self.config
-        H = cues.to_work(pair.H_this_to_other, s, "H")
-        if not pair.inlier.any():
-            return parallax.Step(H)
-        this, other = self._work_points(pair)
-        by_h = cv2.perspectiveTransform(this[None].astype(np.float64), H)[0]
-        h_error = np.linalg.norm(by_h - other, axis=1)
-        if np.mean(h_error[pair.inlier] <= self._prompt_options.ransac_threshold * s) >= (
-                o.parallax_planar):
-            return parallax.Step(H)  # near-planar: H alone describes the scene
-        # matches that move much less than H predicts are the occluder candidates (a rig
-        # riding with the camera): they never shape the scene's field, at any camera speed
-        lagging = (np.linalg.norm(other - this, axis=1)
-                   < o.parallax_min_motion * np.linalg.norm(by_h - this, axis=1))
-        scene = pair.inlier & ~lagging
-        field = parallax.residual_field(this[scene], other[scene], H, self._work,
-                                         o.parallax_sigma)
-        return parallax.Step(H, field)
+        o, s = self.config, self._scale
+        return parallax.scene_step(
+            cues.to_work(pair.H_this_to_other, s, "H"), *self._work_points(pair), pair.inlier,
+            self._work, self._prompt_options.ransac_threshold * s, o.parallax_planar,
+            o.parallax_min_motion, o.parallax_sigma)
 
     def _work_points(self, pair: PairGeometry) -> tuple[np.ndarray, np.ndarray]:
         s = self._scale
@@ -486,6 +479,11 @@ class GeometrySegmenter(SequenceReport, Segmenter):
             mask = regions.snap_to_colour(mask, image, free, o.snap_band, o.snap_window)
         mask = regions.complete_objects(mask, image, free, o.complete_area, o.complete_fill,
                                         o.complete_band, blind)
+        # straight strips (cables) whose still pieces lie on one line; the gaps between the
+        # pieces are often vetoed as scene (docs/masks.md, 6c): only the border bounds them
+        if still:
+            mask = lines.complete_lines(mask, still[0] > o.grow_threshold, ~self._border(c),
+                                        o.line_width, o.line_length, o.line_gap)
         result.occluder = cv2.resize(
             mask.astype(np.uint8), self._full[::-1], interpolation=cv2.INTER_NEAREST
         ).astype(bool)
