@@ -16,7 +16,10 @@ one table: the ``tune`` split is what the segmenter's settings were chosen on, t
 - real photo sets with no occluder (sceaux is ``tune``, every ``extra/<name>`` is
   ``held-out``): the share of pixels masked, which should be about 0;
 - real-background composites (``mask_data.composite``: a hook rig and a date plate drawn
-  onto DAVIS frames, the object counted as occluder), of the split of their DAVIS sequence.
+  onto DAVIS frames, the object counted as occluder), of the split of their DAVIS sequence;
+- ``--suite fresh --fresh DIR``: DAVIS-layout sequences (``DIR/NAME/images``,
+  ``DIR/NAME/gt``) that neither split holds, to judge a change once on footage that
+  nobody has looked at (docs/masks.md, "The evaluation set").
 
 Real data comes from ``COLMASK_DATA``; a set that is not there
 is left out with a note. The rest of this docstring is the original Table 2 run:
@@ -213,11 +216,16 @@ def score_davis(folder: Path) -> dict:
             "s_per_image": (time.perf_counter() - start) / d["n_images"]}
 
 
-def suite_cases(data: Path, split: str, seeds: list[int]) -> list[tuple[str, str, object]]:
+def suite_cases(data: Path, split: str, seeds: list[int],
+                fresh: Path | None = None) -> list[tuple[str, str, object]]:
     """(name, split, thunk) per case; the thunk returns its scores."""
     import mask_data
 
     cases: list[tuple[str, str, object]] = []
+    if split == "fresh":  # DAVIS-layout sequences that neither split holds, judged once
+        for folder in sorted(p for p in fresh.iterdir() if (p / "images").is_dir()):
+            cases.append((f"davis {folder.name}", "fresh", lambda f=folder: score_davis(f)))
+        return cases
     want = {"tune", "held-out"} if split == "all" else {split}
     for preset in SYNTH_PRESETS:
         for seed in [0, *seeds]:
@@ -271,12 +279,13 @@ def score_photos(images: Path, work: Path) -> dict:
             "s_per_image": (time.perf_counter() - start) / len(prompts)}
 
 
-def run_suite(data: Path, split: str, seeds: list[int], only: list[str], json_out) -> None:
+def run_suite(data: Path, split: str, seeds: list[int], only: list[str], json_out,
+              fresh: Path | None = None) -> None:
     import warnings
 
     warnings.simplefilter("ignore")  # the segmenter's one-line warnings: counted in the table
     rows = []
-    for name, part, thunk in suite_cases(data, split, seeds):
+    for name, part, thunk in suite_cases(data, split, seeds, fresh):
         if only and not any(o in name for o in only):
             continue
         r = thunk()
@@ -308,8 +317,11 @@ def main() -> None:
     parser.add_argument("--no-davis", dest="davis", action="store_false",
                         help="skip $COLMASK_DATA/davis (real footage, moving objects)")
     parser.add_argument("--figures", type=Path, help="write prompt figures here and stop")
-    parser.add_argument("--suite", choices=("tune", "held-out", "all"),
-                        help="run the wider evaluation set (one split, or both) and stop")
+    parser.add_argument("--suite", choices=("tune", "held-out", "all", "fresh"),
+                        help="run the wider evaluation set (one split, or both) and stop; "
+                        "fresh: the sequences in --fresh")
+    parser.add_argument("--fresh", type=Path, help="--suite fresh: a folder of DAVIS-layout "
+                        "sequences (NAME/images, NAME/gt) that neither split holds")
     parser.add_argument("--seeds", default="1,2", help="held-out seeds of the crane presets")
     parser.add_argument("--only", default="", help="comma-separated substrings of case names")
     parser.add_argument("--segmenter", default="geometry", help="--suite: the segmenter run")
@@ -333,8 +345,13 @@ def _main(args: argparse.Namespace) -> None:
         item.split("=", 1) for item in args.option))
     os.environ.setdefault("COLMASK_PROGRESS", "0")
     if args.suite:
+        if (args.suite == "fresh") != (args.fresh is not None):
+            raise SystemExit("bench_masks.py: --suite fresh and --fresh DIR go together")
+        if args.fresh is not None and not args.fresh.is_dir():
+            raise SystemExit(f"bench_masks.py: --fresh {args.fresh}: no such folder")
         seeds = [int(s) for s in args.seeds.split(",") if s]
-        run_suite(args.data, args.suite, seeds, [o for o in args.only.split(",") if o], args.json)
+        run_suite(args.data, args.suite, seeds, [o for o in args.only.split(",") if o],
+                  args.json, args.fresh)
         return
     if args.figures:
         args.figures.mkdir(parents=True, exist_ok=True)
