@@ -151,8 +151,8 @@ def test_rig_motion_follows_a_swinging_patch_not_the_ground_behind_it():
 def test_a_swinging_bar_stays_still_to_the_rig_motion_hypothesis(tmp_path):
     """A 14 px bar that swings +-7 px across itself while the camera passes (a cable below
     a trolley camera) is not still within the 3 px tolerance in most comparisons: the
-    stillness cue alone (flow cue off, and no line completion) finds it better when the
-    rig's own motion is searched."""
+    stillness cue alone (flow cue off) finds it better when the rig's own motion is
+    searched."""
     bar = (116, 130, 60, 260)  # y0, y1, x0, x1: across the camera's motion, swinging in y
     frames, masks = translating_frames(texture(H, W + 600, 1), texture(20, 220, 3), (H, W),
                                        bar, 10, 0.0, 1.5, sway=7.0)
@@ -163,13 +163,15 @@ def test_a_swinging_bar_stays_still_to_the_rig_motion_hypothesis(tmp_path):
     sequence, found = list_images(folder), {}
     for radius in (0, 10):
         seg = plugins.create("segmenter", "geometry", still_sway=str(radius))  # as --option
-        seg.config = dataclasses.replace(seg.config, flow_cue=False, line_width=0)
+        seg.config = dataclasses.replace(seg.config, flow_cue=False)
         results = list(seg.segment(sequence))[2:-2]
         found[radius] = np.mean([iou(r, masks[r.index]) for r in results])
         swung = seg.report()["still_comparisons"].get("swung", 0)
         assert (swung > 0) == (radius > 0), swung
     assert found[10] > 0.7 and found[10] > found[0] + 0.05, found
     assert GeometrySegmenter().config.still_sway == 0  # off unless asked for (docs/masks.md)
+    assert GeometrySegmenter(preset="rig").config.still_sway == 10  # a crane's trolley camera
+    assert GeometrySegmenter(preset="rig", still_sway=0).config.still_sway == 0
     with pytest.raises(ColmaskError, match="still_sway must be 0"):
         GeometrySegmenter(still_sway=-1)
 

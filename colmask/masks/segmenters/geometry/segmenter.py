@@ -24,8 +24,7 @@ Per image (sequence order, as a stream with a lag of ``still_offsets`` frames):
    no-grid: one outlier is enough; matches that leave the scene's motion vote
    too); enclosed flat holes are filled; the boundary band is re-decided by
    local colour, twice; large compact regions are completed by GrabCut in a band
-   (``regions.complete_objects``: a moving object's flat parts); straight thin
-   strips (cables) are filled along their lines between their pieces (``lines``);
+   (``regions.complete_objects``: a moving object's flat parts);
 5. frames whose pairs all failed take the nearest earlier (else later) mask:
    occluders that hang from the camera rig stay put in the image.
 
@@ -49,7 +48,7 @@ from colmask import plugins
 from colmask.errors import ColmaskError
 from colmask.images import ImageSequence
 from colmask.interfaces import Segmentation, Segmenter, option
-from colmask.masks.segmenters.geometry import cues, lines, parallax, regions, soft, sway
+from colmask.masks.segmenters.geometry import cues, parallax, regions, soft, sway
 from colmask.masks.segmenters.geometry.prompts import PRESETS as PROMPT_PRESETS
 from colmask.masks.segmenters.geometry.prompts import (
     ImagePrompts,
@@ -111,9 +110,6 @@ class GeometryOptions:
     complete_area: float = 0.005  # image share of a region completed by GrabCut (0: off) ...
     complete_fill: float = 0.2  # ... that fills this much of its box (not a cable) ...
     complete_band: int = 12  # px, ... within this band
-    line_width: int = 14  # px, widest straight thin strip (a cable) filled along its line (0: off)
-    line_length: int = 50  # px, ... its shortest line ...
-    line_gap: int = 15  # px, ... and the longest gap along it that the line bridges
     edge_margin: float = 0.02  # fraction of the width: no flow evidence this close to the edge
     support: bool = True  # keep only regions holding enough sparse outliers (the grid's test)
     support_radius: float = 1.0  # x grid cell: an outlier this close counts for a region
@@ -135,6 +131,9 @@ PRESETS: dict[str, GeometryOptions] = {
         prompts=PROMPT_PRESETS["fast"], work_size=480, flow_preset="fast", still_offsets=3,
         matchers={"sift": {"max_size": 640, "max_features": 1024}}, snap_window=45),
 }
+#: a camera on a rig with hanging cables (a crane's trolley): the stillness test also
+#: searches the hook's own swing (docs/masks.md, step 3b)
+PRESETS["rig"] = replace(PRESETS["paper"], still_sway=10)
 
 
 class GeometrySegmenter(SequenceReport, Segmenter):
@@ -145,7 +144,8 @@ class GeometrySegmenter(SequenceReport, Segmenter):
 
     @dataclass(frozen=True, kw_only=True)
     class Options:
-        preset: str = option("paper", "GeometryOptions preset: paper (Table A1) or fast")
+        preset: str = option("paper", "GeometryOptions preset: paper (Table A1), fast, or rig "
+                             "(paper with still_sway 10: a crane hook's swinging cables)")
         matcher: str = option("sift", "the prompts' matcher (colmask plugins: sift, ...)")
         matcher_options: dict = option(
             default_factory=dict, help="the matcher's options, a JSON object, on top of the "
@@ -160,8 +160,6 @@ class GeometrySegmenter(SequenceReport, Segmenter):
             None, "--soft: the calibrated probability, not the raw anomaly score (None: on)")
         still_sway: int | None = option(None, "how far the stillness test looks for a swinging "
                                         "hook's own motion (None: preset's, 0: off)", unit="px")
-        line_width: int | None = option(None, "widest straight thin strip (a cable) filled "
-                                        "along its line (None: preset's, 14; 0: off)", unit="px")
 
     def __init__(self, options: Options | None = None, /, **overrides: Any) -> None:
         super().__init__(options, **overrides)
@@ -177,13 +175,11 @@ class GeometrySegmenter(SequenceReport, Segmenter):
             config = replace(
                 config, stationary_cue=cue, prompts=replace(config.prompts, stationary_cue=cue),
             )
-        for name in ("work_size", "soft_calibrated", "still_sway", "line_width"):
+        for name in ("work_size", "soft_calibrated", "still_sway"):
             if getattr(given, name) is not None:
                 config = replace(config, **{name: getattr(given, name)})
-        for name in ("still_sway", "line_width"):
-            if getattr(config, name) < 0:
-                raise ColmaskError(
-                    f"{name} must be 0 (off) or more px, not {getattr(config, name)}")
+        if config.still_sway < 0:
+            raise ColmaskError(f"still_sway must be 0 (off) or more px, not {config.still_sway}")
         if config.flow_preset not in _FLOW_PRESETS:
             raise ColmaskError(f"unknown flow preset {config.flow_preset!r}")
         #: the resolved algorithm settings (``options`` are what the user gave)
@@ -286,6 +282,7 @@ class GeometrySegmenter(SequenceReport, Segmenter):
             self.warnings[key.split(": ")[-1]] += 1
 
     def _scene_step(self, pair: PairGeometry) -> parallax.Step:
+        """The scene's motion to ``pair.other`` in work px (``parallax.scene_step``)."""
         o, s = self.config, self._scale
         return parallax.scene_step(
             cues.to_work(pair.H_this_to_other, s, "H"), *self._work_points(pair), pair.inlier,
@@ -479,11 +476,6 @@ class GeometrySegmenter(SequenceReport, Segmenter):
             mask = regions.snap_to_colour(mask, image, free, o.snap_band, o.snap_window)
         mask = regions.complete_objects(mask, image, free, o.complete_area, o.complete_fill,
                                         o.complete_band, blind)
-        # straight strips (cables) whose still pieces lie on one line; the gaps between the
-        # pieces are often vetoed as scene (docs/masks.md, 6c): only the border bounds them
-        if still:
-            mask = lines.complete_lines(mask, still[0] > o.grow_threshold, ~self._border(c),
-                                        o.line_width, o.line_length, o.line_gap)
         result.occluder = cv2.resize(
             mask.astype(np.uint8), self._full[::-1], interpolation=cv2.INTER_NEAREST
         ).astype(bool)
