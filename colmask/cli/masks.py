@@ -47,7 +47,8 @@ def add_parser(subparsers) -> None:
     parser.add_argument("images", type=Path, help="image folder (name order = temporal order)")
     add_output(parser, help="output mask folder")
     add_segmenter_args(parser)
-    parser.add_argument("--preset", default="paper", help="parameter preset (default: paper)")
+    parser.add_argument("--preset", default="paper", help="parameter preset (default: paper; "
+                        "geometry segmenters: paper, fast, or rig for a crane hook's swing)")
     parser.add_argument(
         "--format", default="colmap", metavar="F",
         help="colmap: <image name>.png (default); openmvs: <basename>.mask.png, label 0 = ignore; "

@@ -53,7 +53,8 @@ def add_parser(subparsers) -> None:
     parser.add_argument("images", type=Path, help="image folder (name order = temporal order)")
     add_output(parser, help="work folder")
     add_segmenter_args(parser)
-    parser.add_argument("--preset", default="paper", help="mask preset (default: paper)")
+    parser.add_argument("--preset", default="paper", help="mask preset (default: paper; "
+                        "geometry segmenters: paper, fast, or rig for a crane hook's swing)")
     add_run_args(parser)
     parser.add_argument("--no-sparse-masks", action="store_true", help="SfM without masks")
     parser.add_argument("--no-dense-masks", action="store_true", help="MVS/fusion without masks")
