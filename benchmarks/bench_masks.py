@@ -223,7 +223,8 @@ def suite_cases(data: Path, split: str, seeds: list[int],
 
     cases: list[tuple[str, str, object]] = []
     if split == "fresh":  # DAVIS-layout sequences that neither split holds, judged once
-        for folder in sorted(p for p in fresh.iterdir() if (p / "images").is_dir()):
+        held = [p for p in fresh.iterdir() if (p / "images").is_dir() and (p / "gt").is_dir()]
+        for folder in sorted(held):
             cases.append((f"davis {folder.name}", "fresh", lambda f=folder: score_davis(f)))
         return cases
     want = {"tune", "held-out"} if split == "all" else {split}

@@ -10,6 +10,9 @@ from colmask.cli.common import add_options, add_output, parse_options
 from colmask.errors import ColmaskError
 from colmask.io.mask_files import FORMATS
 
+#: the mask preset, as ``masks`` and ``run`` describe it
+PRESET_HELP = "default: paper; geometry segmenters: paper, fast, or rig for a crane hook's swing"
+
 
 def add_segmenter_args(parser: argparse.ArgumentParser) -> None:
     """The segmenter choice and its options, shared by ``masks``, ``run`` and ``compare``."""
@@ -47,8 +50,7 @@ def add_parser(subparsers) -> None:
     parser.add_argument("images", type=Path, help="image folder (name order = temporal order)")
     add_output(parser, help="output mask folder")
     add_segmenter_args(parser)
-    parser.add_argument("--preset", default="paper", help="parameter preset (default: paper; "
-                        "geometry segmenters: paper, fast, or rig for a crane hook's swing)")
+    parser.add_argument("--preset", default="paper", help=f"parameter preset ({PRESET_HELP})")
     parser.add_argument(
         "--format", default="colmap", metavar="F",
         help="colmap: <image name>.png (default); openmvs: <basename>.mask.png, label 0 = ignore; "

@@ -13,7 +13,7 @@ from colmask.cli.common import (
     add_output,
     parse_options,
 )
-from colmask.cli.masks import add_segmenter_args, segmenter_options
+from colmask.cli.masks import PRESET_HELP, add_segmenter_args, segmenter_options
 
 
 def add_run_args(parser: argparse.ArgumentParser) -> None:
@@ -53,8 +53,7 @@ def add_parser(subparsers) -> None:
     parser.add_argument("images", type=Path, help="image folder (name order = temporal order)")
     add_output(parser, help="work folder")
     add_segmenter_args(parser)
-    parser.add_argument("--preset", default="paper", help="mask preset (default: paper; "
-                        "geometry segmenters: paper, fast, or rig for a crane hook's swing)")
+    parser.add_argument("--preset", default="paper", help=f"mask preset ({PRESET_HELP})")
     add_run_args(parser)
     parser.add_argument("--no-sparse-masks", action="store_true", help="SfM without masks")
     parser.add_argument("--no-dense-masks", action="store_true", help="MVS/fusion without masks")
