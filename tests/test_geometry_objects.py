@@ -53,28 +53,6 @@ def test_boxes_need_geometry_support_or_an_accepted_box_before_them():
     assert [i for i, _, _ in accept_boxes(boxes, mask, [], 0.05, 0.5)] == [0]
 
 
-def test_a_weak_box_is_accepted_only_where_it_continues_a_track():
-    mask = np.zeros((100, 200), bool)
-    mask[0:40, 0:40] = True
-    boxes = np.array([[0, 0, 40, 40],        # fully supported, but weak
-                      [100, 50, 140, 90],    # weak, continues last image's box
-                      [150, 10, 190, 50]])   # confident, nothing covered, nothing before
-    previous = [np.array([102, 52, 142, 92])]
-    weak = np.array([True, True, False])
-    accepted = accept_boxes(boxes, mask, previous, 0.05, 0.5, weak=weak)
-    assert [(i, tracked) for i, _, tracked in accepted] == [(1, True)]
-    # the same boxes all confident: support accepts the first as before
-    assert [i for i, _, _ in accept_boxes(boxes, mask, previous, 0.05, 0.5,
-                                          weak=np.zeros(3, bool))] == [0, 1]
-    # with nothing to continue, no weak box is accepted, however well supported
-    assert accept_boxes(boxes[:2], mask, [], 0.05, 0.5, weak=weak[:2]) == []
-    # a weak box continues only a confident one: last image's box was weak itself
-    assert accept_boxes(boxes, mask, previous, 0.05, 0.5, weak=weak, confident=[]) == []
-    # a confident box still continues any accepted box
-    assert [i for i, _, _ in accept_boxes(boxes[1:], mask, previous, 0.05, 0.5,
-                                          weak=np.zeros(2, bool), confident=[])] == [0]
-
-
 def _flat_object_on_texture(seed: int = 0):
     """A plain ellipse (the object's flat flank) on a noisy background, 240 x 320."""
     rng = np.random.default_rng(seed)
@@ -121,8 +99,6 @@ def test_bad_thresholds_are_refused(yolov3_tiny):
         GeometryObjectsSegmenter(checkpoint=weights, temporal_radius=-1)
     with pytest.raises(ColmaskError, match="temporal_share"):
         GeometryObjectsSegmenter(checkpoint=weights, temporal_share=0.0)
-    with pytest.raises(ColmaskError, match=r"track_conf must be in \[0, conf=0.2\]"):
-        GeometryObjectsSegmenter(checkpoint=weights, track_conf=0.5)
 
 
 @pytest.fixture(scope="module")

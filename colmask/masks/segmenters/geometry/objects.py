@@ -73,23 +73,15 @@ def box_support(mask: np.ndarray, box: np.ndarray) -> float:
 
 
 def accept_boxes(boxes: np.ndarray, mask: np.ndarray, previous: list[np.ndarray],
-                 support: float, track_iou: float, weak: np.ndarray | None = None,
-                 confident: list[np.ndarray] | None = None) -> list[tuple[int, float, bool]]:
+                 support: float, track_iou: float) -> list[tuple[int, float, bool]]:
     """(index, support, tracked) for each of ``boxes`` [B x 4] that the geometry ``mask``
     supports (covers at least ``support`` of it) or that continues one of ``previous``
-    (IoU above ``track_iou``). A box flagged in ``weak`` [B] bool (its score below the
-    detector's ``conf``) is accepted only where it continues one of ``confident`` (the
-    boxes of ``previous`` that were not weak; default: all of ``previous``), so weak boxes
-    never carry each other's track."""
+    (IoU above ``track_iou``)."""
     accepted = []
-    strong = previous if confident is None else confident
     for i, box in enumerate(np.asarray(boxes, np.float64).reshape(-1, 4)):
         share = box_support(mask, box)
-        weak_box = weak is not None and bool(weak[i])
-        supported = share >= support and not weak_box
-        tracked = not supported and any(box_iou(box, p) > track_iou
-                                        for p in (strong if weak_box else previous))
-        if supported or tracked:
+        tracked = share < support and any(box_iou(box, p) > track_iou for p in previous)
+        if share >= support or tracked:
             accepted.append((i, share, tracked))
     return accepted
 
@@ -169,9 +161,6 @@ class GeometryObjectsSegmenter(GeometrySegmenter):
         config: Path | None = option(
             None, "Darknet .cfg (default: <checkpoint stem>.cfg beside it)")
         conf: float = option(0.2, "detector confidence a box needs")
-        track_conf: float | None = option(
-            None, "lower detector confidence enough for a box that continues a box accepted "
-            "in the previous image (default: conf)")
         nms: float = option(0.5, "the detector's per-class NMS IoU")
         support: float = option(
             0.05, "share of a box the geometry mask must cover for it to be accepted")
@@ -221,12 +210,8 @@ class GeometryObjectsSegmenter(GeometrySegmenter):
                 f"{o.rig_radius}, {o.rig_slack} and {o.rig_share}")
         if int(o.object_size) < 32:
             raise ColmaskError(f"object_size must be at least 32 px, got {o.object_size}")
-        if o.track_conf is not None and not 0.0 <= o.track_conf <= o.conf:
-            raise ColmaskError(
-                f"track_conf must be in [0, conf={o.conf}], got {o.track_conf}")
-        self.detector = YoloBoxSegmenter(
-            checkpoint=o.checkpoint, config=o.config, iou=o.nms, device=o.device,
-            conf=o.conf if o.track_conf is None else o.track_conf)
+        self.detector = YoloBoxSegmenter(checkpoint=o.checkpoint, config=o.config,
+                                         conf=o.conf, iou=o.nms, device=o.device)
         self.objects: Counter[str] = Counter()
 
     def _movable(self) -> np.ndarray:
@@ -254,7 +239,6 @@ class GeometryObjectsSegmenter(GeometrySegmenter):
         working-size grey and the accepted boxes [B x 4] px (for the temporal vote)."""
         o = self.options
         previous: list[np.ndarray] = []
-        confident: list[np.ndarray] = []
         start = getattr(sequence, "start", 0)
         geometry = super().segment(sequence)
         if o.exclusive and int(o.rig_radius) > 0:
@@ -269,11 +253,8 @@ class GeometryObjectsSegmenter(GeometrySegmenter):
             movable = self._movable()
             keep = movable[classes] if len(classes) else np.zeros(0, bool)
             boxes, scores, classes = boxes[keep], scores[keep], classes[keep]
-            weak = scores < o.conf
-            accepted = accept_boxes(boxes, result.occluder, previous, o.support, o.track_iou,
-                                    weak=weak, confident=confident)
+            accepted = accept_boxes(boxes, result.occluder, previous, o.support, o.track_iou)
             previous = [boxes[i] for i, _, _ in accepted]
-            confident = [boxes[i] for i, _, _ in accepted if not weak[i]]
             before = result.occluder
             if o.exclusive and accepted:
                 before = touching(before, [boxes[i] for i, _, _ in accepted])
